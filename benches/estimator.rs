@@ -1,0 +1,2 @@
+//! Criterion bench of the estimator step (to be written).
+fn main() {}

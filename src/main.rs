@@ -1,0 +1,45 @@
+//! The `boxtrack` command line: parses arguments and hands each subcommand to its module in
+//! `boxtrack::commands`. Nothing else lives here.
+
+use clap::{Parser, Subcommand};
+
+use boxtrack::commands;
+
+#[derive(Parser)]
+#[command(name = "boxtrack", version, about = "Find, estimate and follow a moving target from camera bounding boxes, over MAVLink")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Run the closed loop in-process on a scenario (default: the paper's experiment).
+    Sim(commands::sim::Args),
+    /// Time the estimator step on a deterministic synthetic stream.
+    Bench(commands::bench::Args),
+    /// Fly: the live MAVLink runtime for PX4 offboard and ArduPilot GUIDED.
+    Run(commands::run::Args),
+    /// Validate a configuration file and print the effective configuration.
+    CheckConfig(commands::check_config::Args),
+    /// Read the vehicle's pose over MAVLink and send simulated detections of a scenario's target.
+    FakeDetector(commands::fake_detector::Args),
+}
+
+fn main() -> std::process::ExitCode {
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Sim(a) => commands::sim::main(a),
+        Command::Bench(a) => commands::bench::main(a),
+        Command::Run(a) => commands::run::main(a),
+        Command::CheckConfig(a) => commands::check_config::main(a),
+        Command::FakeDetector(a) => commands::fake_detector::main(a),
+    };
+    match result {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("boxtrack: error: {e:#}");
+            std::process::ExitCode::from(2)
+        }
+    }
+}

@@ -1,0 +1,1 @@
+//! (tlog: to be written.)
