@@ -1,1 +1,34 @@
-//! (controller: to be written.)
+//! The controller: image-based visual servoing with the estimated target velocity as
+//! feed-forward, then the safety envelope.
+//!
+//! Owns: the IBVS law (`ibvs`), the viewing-angle law, and the limits every setpoint passes
+//! through (`envelope`). Must never: do I/O, read a clock, or output a non-finite number.
+//!
+//! # Public interface (the contract `sim` and `run` are written against)
+//! - `Ibvs::new(cfg: ControllerConfig) -> Result<Ibvs, ConfigError>`;
+//!   `Ibvs::command(&self, est: &Estimate, vehicle: &VehicleState) -> IbvsOutput`
+//!   (`IbvsOutput.setpoint: Setpoint` plus diagnostics: feature error, ψ, whether the angle
+//!   law acted).
+//! - `Envelope::new(cfg: EnvelopeConfig) -> Result<Envelope, ConfigError>`;
+//!   `Envelope::limit(&mut self, wanted: Setpoint, vehicle: &VehicleState, home_ned_m:
+//!   Vector3<f64>, dt_s: f64) -> Limited` (the setpoint to send and which limits acted);
+//!   `Envelope::hold(&mut self, ...)`: the zero-velocity hold, slewed.
+
+use nalgebra::Vector3;
+
+/// What the vehicle is asked to do: a velocity in NED and a yaw rate.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Setpoint {
+    /// Velocity in NED (m/s).
+    pub v_ned_mps: Vector3<f64>,
+    /// Yaw rate (rad/s), positive clockwise seen from above (NED).
+    pub yaw_rate_radps: f64,
+}
+
+impl Setpoint {
+    pub const HOLD: Setpoint = Setpoint { v_ned_mps: Vector3::new(0.0, 0.0, 0.0), yaw_rate_radps: 0.0 };
+
+    pub fn is_finite(&self) -> bool {
+        self.v_ned_mps.iter().all(|v| v.is_finite()) && self.yaw_rate_radps.is_finite()
+    }
+}

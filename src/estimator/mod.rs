@@ -1,1 +1,72 @@
-//! (estimator: to be written.)
+//! The target estimator: the paper's 9-state UKF with online process-noise estimation.
+//!
+//! Owns: the filter state, its covariance, the adaptive-Q window and the counters of
+//! everything that went wrong. Must never: do I/O, read a clock, or return a non-finite
+//! estimate (bad inputs are rejected with an error value, never a panic).
+//!
+//! Layout: `ukf` (generic, statically sized UKF), `target` (the paper's process and
+//! measurement models), `adaptive_q` (the windowed Q estimate), `config` (serde + validation).
+//!
+//! # State (in the estimator frame `e`: the level virtual camera or the real camera)
+//! `x = [x1, x2, x3, xq, yq, zq, vqx, vqy, vqz]`: `x1 = X/Z, x2 = Y/Z, x3 = 1/Z` of the
+//! target's reference point relative to the camera in `e` axes, then the target's position
+//! (m) and velocity (m/s) in NED.
+//!
+//! # Public interface (the contract the controller, `sim` and `run` are written against)
+//! - `TargetEstimator::new(cfg: EstimatorConfig, intrinsics: Intrinsics, mount: CameraMount)
+//!    -> Result<TargetEstimator, ConfigError>`
+//! - `TargetEstimator::step(&mut self, t_s: f64, vehicle: &VehicleState, bbox: Option<&BoxPx>)
+//!    -> Result<StepReport, EstimatorError>`: advance from the last step to `t_s` (s, any
+//!    monotonic clock) with the camera motion taken from `vehicle` (the pose at `t_s`, i.e. at
+//!    the box's capture time), then fuse the box (real-camera pixels) if any, else the camera
+//!    position only. The first box initialises the filter.
+//! - `TargetEstimator::estimate(&self) -> Option<Estimate>` (None until initialised).
+//! - `TargetEstimator::counters(&self) -> &Counters`, `reset(&mut self)`.
+
+use nalgebra::{Rotation3, SMatrix, SVector, Vector3};
+
+use crate::geometry::Frame;
+
+/// Number of states.
+pub const N_X: usize = 9;
+
+/// Named state indices.
+pub mod idx {
+    pub const X1: usize = 0;
+    pub const X2: usize = 1;
+    pub const X3: usize = 2;
+    pub const POS: usize = 3;
+    pub const VEL: usize = 6;
+}
+
+pub type StateVector = SVector<f64, N_X>;
+pub type StateCovariance = SMatrix<f64, N_X, N_X>;
+
+/// The estimate after a step, with everything the controller and the records need.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Estimate {
+    /// Time of the estimate (s, the caller's clock).
+    pub t_s: f64,
+    /// The frame of the image features `x1, x2, x3`.
+    pub frame: Frame,
+    /// State (see the module doc).
+    pub x: StateVector,
+    /// State covariance.
+    pub P: StateCovariance,
+    /// Estimator frame → NED at `t_s`.
+    pub R_ne: Rotation3<f64>,
+    /// Target centre in NED (m) (what a user wants: the reference point corrected for the
+    /// target's size where the model has one).
+    pub r_q_ned_m: Vector3<f64>,
+    /// Target velocity in NED (m/s).
+    pub v_q_ned_mps: Vector3<f64>,
+    /// Target velocity in the estimator frame's axes (m/s): the controller's feed-forward.
+    pub v_q_e_mps: Vector3<f64>,
+    /// Whether the velocity estimate is confident enough to act on (horizontal velocity
+    /// standard deviation below the configured threshold).
+    pub velocity_confident: bool,
+    /// Distance from the camera to the target centre (m).
+    pub range_m: f64,
+    /// Diagonal of the process noise in use this step.
+    pub q_diag: StateVector,
+}
