@@ -13,8 +13,20 @@
 //!   `Envelope::limit(&mut self, wanted: Setpoint, vehicle: &VehicleState, home_ned_m:
 //!   Vector3<f64>, dt_s: f64) -> Limited` (the setpoint to send and which limits acted);
 //!   `Envelope::hold(&mut self, ...)`: the zero-velocity hold, slewed.
+//!
+//! Layout: `ibvs` (the law and the interaction matrix), `angle` (the viewing-angle law),
+//! `envelope` (the limits), `config` (serde + validation of `[controller]` and `[envelope]`).
 
 use nalgebra::Vector3;
+
+pub mod angle;
+pub mod config;
+pub mod envelope;
+pub mod ibvs;
+
+pub use config::{AngleLawConfig, ControllerConfig, DofSet, EnvelopeConfig, FeedForward, Side};
+pub use envelope::{Envelope, LimitFlags, Limited};
+pub use ibvs::{Ibvs, IbvsFault, IbvsOutput, Twist};
 
 /// What the vehicle is asked to do: a velocity in NED and a yaw rate.
 #[derive(Debug, Clone, Copy, PartialEq)]

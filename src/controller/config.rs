@@ -1,0 +1,296 @@
+//! Configuration of the controller (`[controller]`) and of the safety envelope (`[envelope]`).
+//!
+//! Owns: the tunables of the IBVS law, the viewing-angle law and the limits, their defaults
+//! (with units in the names) and their validation. Must never: read files, or hold defaults of
+//! other modules.
+
+use serde::{Deserialize, Serialize};
+
+use crate::config::{ConfigError, Validate};
+
+/// Which camera degrees of freedom the least-squares solve may command. The camera's `v_x`
+/// is never in the solve: the viewing-angle law sets it. A DOF outside the set is never
+/// commanded (its camera velocity is zero).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum DofSet {
+    /// `v_y, v_z, ω_y`: vertical, forward and yaw in the level camera — what a multirotor
+    /// with a fixed camera realises (3×3, exact where non-singular).
+    #[default]
+    Multirotor,
+    /// `v_y, v_z, ω_x, ω_y, ω_z`: the paper's 3×5 minimum-norm law, for a free camera or a
+    /// 3-axis gimbal. A multirotor realises only the yaw part of the angular velocity.
+    Paper,
+}
+
+/// The camera twist components, in the order of the interaction matrix's columns.
+pub const DOF_VX: usize = 0;
+pub const DOF_VY: usize = 1;
+pub const DOF_VZ: usize = 2;
+pub const DOF_WX: usize = 3;
+pub const DOF_WY: usize = 4;
+pub const DOF_WZ: usize = 5;
+
+impl DofSet {
+    /// Which of the six twist components `[v_x, v_y, v_z, ω_x, ω_y, ω_z]` are solved for.
+    pub fn mask(self) -> [bool; 6] {
+        match self {
+            DofSet::Multirotor => [false, true, true, false, true, false],
+            DofSet::Paper => [false, true, true, true, true, true],
+        }
+    }
+}
+
+/// When the estimated target velocity is used as feed-forward.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum FeedForward {
+    /// Always (the paper). The estimator starts with `v_q = 0`, so an early estimate adds
+    /// little; the envelope bounds whatever it adds.
+    #[default]
+    Always,
+    /// Only when the estimate says its velocity is confident.
+    Confident,
+    /// Never: plain IBVS (for comparison).
+    Off,
+}
+
+/// Which side of the target the camera is held on (relative to the target's heading).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum Side {
+    /// The target's left (the paper): `ψ_exp = −90°`.
+    #[default]
+    Left,
+    /// The target's right: `ψ_exp = +90°`.
+    Right,
+    /// Behind the target: `ψ_exp = 180°`.
+    Behind,
+}
+
+impl Side {
+    /// `ψ_exp` (rad) in the convention of `angle::viewing_angle_rad`.
+    pub fn psi_exp_rad(self) -> f64 {
+        use std::f64::consts::{FRAC_PI_2, PI};
+        match self {
+            Side::Left => -FRAC_PI_2,
+            Side::Right => FRAC_PI_2,
+            Side::Behind => PI,
+        }
+    }
+}
+
+/// The viewing-angle law for the camera's `v_x` (paper eq. `vcx`).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct AngleLawConfig {
+    /// Whether the law acts at all (off: `v_x` is the feed-forward only).
+    pub enabled: bool,
+    /// Side of the target to hold the camera on.
+    pub side: Side,
+    /// Gain k (m/s per rad of viewing-angle error). Default 1.3: what a prototype flew well
+    /// with; the paper's own form `w_im d_exp / (FOV_u f_x)` gives 6.6 for its camera at
+    /// 5.5 m (see `angle::paper_gain_mps_per_rad`), a ψ time constant of 0.8 s against 4.2 s.
+    pub gain_mps_per_rad: f64,
+    /// Bound on the law's contribution to `v_x` (m/s). Default 2.0.
+    pub max_mps: f64,
+    /// The heading is undefined for a stopped target: below this horizontal speed (m/s) the
+    /// law does not act and ψ is not reported. Default 0.5.
+    pub min_target_speed_mps: f64,
+}
+
+impl Default for AngleLawConfig {
+    fn default() -> Self {
+        Self { enabled: true, side: Side::Left, gain_mps_per_rad: 1.3, max_mps: 2.0, min_target_speed_mps: 0.5 }
+    }
+}
+
+impl Validate for AngleLawConfig {
+    fn validate(&self, key: &str) -> Result<(), ConfigError> {
+        ConfigError::positive(key, "gain_mps_per_rad", self.gain_mps_per_rad)?;
+        ConfigError::positive(key, "max_mps", self.max_mps)?;
+        ConfigError::positive(key, "min_target_speed_mps", self.min_target_speed_mps)?;
+        Ok(())
+    }
+}
+
+/// The IBVS law (DESIGN.md, "Controller").
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ControllerConfig {
+    /// Convergence rate λ of the feature error, `ė = −λ e` (1/s). Default 1.0: a 1 s time
+    /// constant, a few times slower than a multirotor's velocity response (~0.3 s).
+    pub gain_lambda_per_s: f64,
+    /// Desired `x1*` (normalised image coordinate, 0 = image centre). Default 0.
+    pub x1_star: f64,
+    /// Desired `x2*` (normalised image coordinate, 0 = image centre). Default 0.
+    pub x2_star: f64,
+    /// Expected distance to the target d_exp (m); `x3* = 1/d_exp`. Default 5.5 (the paper).
+    pub d_exp_m: f64,
+    /// Degrees of freedom of the solve. Default `multirotor`.
+    pub dofs: DofSet,
+    /// When to use the estimated target velocity as feed-forward. Default `always`.
+    pub feed_forward: FeedForward,
+    /// Singular values of the solve below this fraction of the largest are treated as zero
+    /// (rank deficiency). Default 1e-6: only true singularities; at 100 m range the depth
+    /// direction's singular value is still ~1e-4 of the largest.
+    pub rank_tol_rel: f64,
+    /// The viewing-angle law.
+    pub angle_law: AngleLawConfig,
+}
+
+impl Default for ControllerConfig {
+    fn default() -> Self {
+        Self {
+            gain_lambda_per_s: 1.0,
+            x1_star: 0.0,
+            x2_star: 0.0,
+            d_exp_m: 5.5,
+            dofs: DofSet::Multirotor,
+            feed_forward: FeedForward::Always,
+            rank_tol_rel: 1e-6,
+            angle_law: AngleLawConfig::default(),
+        }
+    }
+}
+
+impl Validate for ControllerConfig {
+    fn validate(&self, key: &str) -> Result<(), ConfigError> {
+        ConfigError::positive(key, "gain_lambda_per_s", self.gain_lambda_per_s)?;
+        // |x*| ≤ 2 is a 63° half-angle off the optical axis: beyond any sane camera.
+        ConfigError::in_range(key, "x1_star", self.x1_star, -2.0, 2.0)?;
+        ConfigError::in_range(key, "x2_star", self.x2_star, -2.0, 2.0)?;
+        ConfigError::positive(key, "d_exp_m", self.d_exp_m)?;
+        ConfigError::in_range(key, "rank_tol_rel", self.rank_tol_rel, 1e-15, 0.1)?;
+        self.angle_law.validate(&ConfigError::key(key, "angle_law"))
+    }
+}
+
+/// The safety envelope every setpoint passes through.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EnvelopeConfig {
+    /// Maximum horizontal speed (m/s). Default 8: a 4 m/s target plus the angle law's 2 m/s
+    /// plus margin to catch up.
+    pub max_horizontal_speed_mps: f64,
+    /// Maximum climb speed (m/s). Default 2.
+    pub max_climb_speed_mps: f64,
+    /// Maximum descent speed (m/s). Default 1 (descending into one's own downwash is slower
+    /// to recover from than climbing).
+    pub max_descent_speed_mps: f64,
+    /// Maximum yaw rate (rad/s). Default 1.0 (57°/s).
+    pub max_yaw_rate_radps: f64,
+    /// Maximum change of the commanded velocity, as an acceleration (m/s², on the 3-D
+    /// vector). Default 3 (about 17° of tilt).
+    pub max_accel_mps2: f64,
+    /// Maximum change of the commanded yaw rate (rad/s²). Default 3.
+    pub max_yaw_accel_radps2: f64,
+    /// Minimum altitude above home (m): no descent below it, climb back if below. Default 0.5,
+    /// so that the paper's scenario (1 m above a car) flies; raise it for real flights.
+    pub min_altitude_m: f64,
+    /// Maximum altitude above home (m). Default 120.
+    pub max_altitude_m: f64,
+    /// Maximum horizontal distance from home (m): no command that increases the distance
+    /// beyond it; outside it only inward motion is commanded. Default 200.
+    pub max_distance_from_home_m: f64,
+    /// How hard the floor, ceiling and fence push back (1/s): the allowed speed towards a
+    /// boundary is `min(k·margin, sqrt(2·a_max·margin))`, and beyond it the vehicle is sent
+    /// back at `k·excess`. Default 1.
+    pub boundary_gain_per_s: f64,
+    /// A `dt` larger than this (s) is treated as this for the slew (the first call, a gap).
+    /// Default 0.5.
+    pub max_dt_s: f64,
+}
+
+impl Default for EnvelopeConfig {
+    fn default() -> Self {
+        Self {
+            max_horizontal_speed_mps: 8.0,
+            max_climb_speed_mps: 2.0,
+            max_descent_speed_mps: 1.0,
+            max_yaw_rate_radps: 1.0,
+            max_accel_mps2: 3.0,
+            max_yaw_accel_radps2: 3.0,
+            min_altitude_m: 0.5,
+            max_altitude_m: 120.0,
+            max_distance_from_home_m: 200.0,
+            boundary_gain_per_s: 1.0,
+            max_dt_s: 0.5,
+        }
+    }
+}
+
+impl Validate for EnvelopeConfig {
+    fn validate(&self, key: &str) -> Result<(), ConfigError> {
+        ConfigError::positive(key, "max_horizontal_speed_mps", self.max_horizontal_speed_mps)?;
+        ConfigError::positive(key, "max_climb_speed_mps", self.max_climb_speed_mps)?;
+        ConfigError::positive(key, "max_descent_speed_mps", self.max_descent_speed_mps)?;
+        ConfigError::positive(key, "max_yaw_rate_radps", self.max_yaw_rate_radps)?;
+        ConfigError::positive(key, "max_accel_mps2", self.max_accel_mps2)?;
+        ConfigError::positive(key, "max_yaw_accel_radps2", self.max_yaw_accel_radps2)?;
+        ConfigError::finite(key, "min_altitude_m", self.min_altitude_m)?;
+        ConfigError::finite(key, "max_altitude_m", self.max_altitude_m)?;
+        if self.max_altitude_m <= self.min_altitude_m {
+            return Err(ConfigError::new(
+                ConfigError::key(key, "max_altitude_m"),
+                format!("must be above min_altitude_m ({}), got {}", self.min_altitude_m, self.max_altitude_m),
+            ));
+        }
+        ConfigError::positive(key, "max_distance_from_home_m", self.max_distance_from_home_m)?;
+        ConfigError::positive(key, "boundary_gain_per_s", self.boundary_gain_per_s)?;
+        ConfigError::positive(key, "max_dt_s", self.max_dt_s)?;
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::parse_toml;
+
+    #[derive(Debug, Deserialize)]
+    #[serde(deny_unknown_fields)]
+    struct Doc {
+        controller: ControllerConfig,
+        envelope: EnvelopeConfig,
+    }
+    impl Validate for Doc {
+        fn validate(&self, _key: &str) -> Result<(), ConfigError> {
+            self.controller.validate("controller")?;
+            self.envelope.validate("envelope")
+        }
+    }
+
+    #[test]
+    fn defaults_validate_and_partial_sections_fill_in() {
+        ControllerConfig::default().validate("controller").unwrap();
+        EnvelopeConfig::default().validate("envelope").unwrap();
+        let d: Doc = parse_toml(
+            "[controller]\ndofs = \"paper\"\n[controller.angle_law]\nside = \"right\"\n[envelope]\nmax_yaw_rate_radps = 0.5\n",
+            "test",
+        )
+        .unwrap();
+        assert_eq!(d.controller.dofs, DofSet::Paper);
+        assert_eq!(d.controller.angle_law.side, Side::Right);
+        assert_eq!(d.controller.angle_law.gain_mps_per_rad, AngleLawConfig::default().gain_mps_per_rad);
+        assert_eq!(d.envelope.max_yaw_rate_radps, 0.5);
+        assert_eq!(d.envelope.max_accel_mps2, EnvelopeConfig::default().max_accel_mps2);
+    }
+
+    #[test]
+    fn bad_values_name_their_key() {
+        let cases = [
+            ("[controller]\ngain_lambda_per_s = -1.0\n[envelope]\n", "controller.gain_lambda_per_s"),
+            ("[controller]\nd_exp_m = 0.0\n[envelope]\n", "controller.d_exp_m"),
+            ("[controller.angle_law]\nmax_mps = nan\n[envelope]\n", "controller.angle_law.max_mps"),
+            ("[controller]\ndofs = \"gimbal\"\n[envelope]\n", "controller.dofs"),
+            ("[controller]\nlambda = 1.0\n[envelope]\n", "controller.lambda"),
+            ("[controller]\n[envelope]\nmax_accel_mps2 = 0.0\n", "envelope.max_accel_mps2"),
+            ("[controller]\n[envelope]\nmin_altitude_m = 200.0\n", "envelope.max_altitude_m"),
+        ];
+        for (text, key) in cases {
+            let e = parse_toml::<Doc>(text, "test").unwrap_err();
+            assert_eq!(e.key, key, "{text}: {e}");
+        }
+    }
+}
