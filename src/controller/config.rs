@@ -131,6 +131,13 @@ pub struct ControllerConfig {
     pub dofs: DofSet,
     /// When to use the estimated target velocity as feed-forward. Default `always`.
     pub feed_forward: FeedForward,
+    /// Bound on the feedback's linear speed relative to the target (m/s). Beyond it the
+    /// whole feedback twist is scaled down, which keeps the feature moving straight towards
+    /// `s*` (only slower) and leaves the feed-forward and the angle law intact — unlike the
+    /// envelope's speed limit, which scales everything. Needed because the `1/Z` feature asks
+    /// for a closing speed of about `λ (Z − d_exp) Z / d_exp`: 8 m/s at 10 m, 53 m/s at 20 m.
+    /// Default 5.
+    pub max_feedback_speed_mps: f64,
     /// Singular values of the solve below this fraction of the largest are treated as zero
     /// (rank deficiency). Default 1e-6: only true singularities; at 100 m range the depth
     /// direction's singular value is still ~1e-4 of the largest.
@@ -148,6 +155,7 @@ impl Default for ControllerConfig {
             d_exp_m: 5.5,
             dofs: DofSet::Multirotor,
             feed_forward: FeedForward::Always,
+            max_feedback_speed_mps: 5.0,
             rank_tol_rel: 1e-6,
             angle_law: AngleLawConfig::default(),
         }
@@ -161,6 +169,7 @@ impl Validate for ControllerConfig {
         ConfigError::in_range(key, "x1_star", self.x1_star, -2.0, 2.0)?;
         ConfigError::in_range(key, "x2_star", self.x2_star, -2.0, 2.0)?;
         ConfigError::positive(key, "d_exp_m", self.d_exp_m)?;
+        ConfigError::positive(key, "max_feedback_speed_mps", self.max_feedback_speed_mps)?;
         ConfigError::in_range(key, "rank_tol_rel", self.rank_tol_rel, 1e-15, 0.1)?;
         self.angle_law.validate(&ConfigError::key(key, "angle_law"))
     }

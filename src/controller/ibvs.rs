@@ -26,7 +26,10 @@
 //! solved for the minimum-norm least-squares `δ = L_D⁺ b` (SVD; singular values below
 //! `rank_tol_rel · σ_max` dropped, so rank deficiency gives a finite, reduced command).
 //! Minimum norm in `δ` (the velocity *relative to the target*) rather than in `u` is the
-//! choice that makes the feed-forward pass through untouched, as in the paper.
+//! choice that makes the feed-forward pass through untouched, as in the paper. If the linear
+//! part of `δ` exceeds `max_feedback_speed_mps`, all of `δ` is scaled down (far from the
+//! target the `1/Z` feature asks for a closing speed growing like `Z²`); then
+//! `ė = −λ k e − (1 − k) L r` with the reported `feedback_scale` k.
 //!
 //! Reduction to the paper: with D = {v_y, v_z, ω_x, ω_y, ω_z} there are no linear
 //! components outside D and x, so `r = [v_ψ, 0, …]` and
@@ -138,6 +141,9 @@ pub struct IbvsOutput {
     pub angle_law_active: bool,
     /// Numerical rank of the solve (0 on a fault).
     pub rank: usize,
+    /// Factor (≤ 1) the feedback twist δ was scaled by to respect `max_feedback_speed_mps`;
+    /// 1 when the bound did not act.
+    pub feedback_scale: f64,
     /// Norm of the commanded angular velocity a multirotor cannot realise (rad/s): all of
     /// `ω` except its component about NED down.
     pub unrealised_w_radps: f64,
@@ -154,6 +160,7 @@ impl IbvsOutput {
             psi_rad: None,
             angle_law_active: false,
             rank: 0,
+            feedback_scale: 0.0,
             unrealised_w_radps: 0.0,
             fault: Some(fault),
         }
@@ -226,8 +233,9 @@ impl Ibvs {
             return IbvsOutput::hold(IbvsFault::SolveFailed);
         };
 
+        let (delta, feedback_scale) = bound_feedback(sol.u, self.cfg.max_feedback_speed_mps);
         // u = [V̂_q; 0] + r_fixed + δ: linear components in D and x carry the feed-forward.
-        let mut twist = r_fixed + sol.u;
+        let mut twist = r_fixed + delta;
         for j in 0..3 {
             twist[j] += v_ff_e[j];
         }
@@ -242,6 +250,7 @@ impl Ibvs {
             psi_rad,
             angle_law_active,
             rank: sol.rank,
+            feedback_scale,
             unrealised_w_radps,
             fault: None,
         }
@@ -259,6 +268,18 @@ impl Ibvs {
         } else {
             Vector3::zeros()
         }
+    }
+}
+
+/// Scales the feedback twist so that its linear part is at most `max_mps` (module doc of
+/// `ControllerConfig::max_feedback_speed_mps`). Returns it and the factor used.
+fn bound_feedback(delta: Twist, max_mps: f64) -> (Twist, f64) {
+    let speed = delta.fixed_rows::<3>(0).norm();
+    if speed > max_mps {
+        let k = max_mps / speed;
+        (delta * k, k)
+    } else {
+        (delta, 1.0)
     }
 }
 
@@ -385,7 +406,8 @@ mod tests {
 
     fn check_exact_rate(dofs: DofSet, angle_law: bool) {
         let mut rng = Rng(0x1234_5678_9abc_def1);
-        let mut cfg = ControllerConfig { dofs, ..ControllerConfig::default() };
+        // The feedback bound would (correctly) slow the error down at range: not here.
+        let mut cfg = ControllerConfig { dofs, max_feedback_speed_mps: 1e9, ..ControllerConfig::default() };
         cfg.angle_law.enabled = angle_law;
         let ibvs = Ibvs::new(cfg).unwrap();
         let mut saw_angle_law = false;
@@ -398,6 +420,7 @@ mod tests {
             let out = ibvs.command(&est, &hover());
             assert_eq!(out.fault, None);
             assert_eq!(out.rank, 3);
+            assert_eq!(out.feedback_scale, 1.0);
             saw_angle_law |= out.angle_law_active && out.camera_twist[DOF_VX] != v_q.x;
             let want = -cfg.gain_lambda_per_s * out.error;
             let got = e_dot(&est, &out.camera_twist, &v_q);
@@ -512,6 +535,65 @@ mod tests {
             assert_eq!(out.setpoint, Setpoint::HOLD);
         }
         assert_eq!(ibvs.command(&good, &hover()).fault, None);
+    }
+
+    #[test]
+    fn far_target_feedback_is_bounded_keeping_direction_and_feed_forward() {
+        let mut cfg = ControllerConfig::default();
+        cfg.angle_law.enabled = false;
+        let ibvs = Ibvs::new(cfg).unwrap();
+        let v_q = Vector3::new(1.5, 0.0, 2.0);
+        let est = estimate(Vector3::new(3.0, 2.0, 30.0), v_q, Rotation3::identity(), true);
+        let out = ibvs.command(&est, &hover());
+        assert!(out.feedback_scale < 0.5, "{}", out.feedback_scale);
+        let rel = out.camera_twist.fixed_rows::<3>(0) - v_q;
+        assert!((rel.norm() - cfg.max_feedback_speed_mps).abs() < 1e-9, "{rel:?}");
+        // With the angle law off `r` is zero, so the error still decays along −e.
+        let got = e_dot(&est, &out.camera_twist, &v_q);
+        let want = -cfg.gain_lambda_per_s * out.feedback_scale * out.error;
+        assert!((got - want).norm() < 1e-9 * want.norm(), "{got:?} vs {want:?}");
+    }
+
+    #[test]
+    fn angle_law_acts_only_on_a_confident_moving_target() {
+        let ibvs = Ibvs::new(ControllerConfig::default()).unwrap();
+        // Level camera facing east (R_nv for yaw 90°), target ahead moving north at 3 m/s:
+        // the camera is west of it, on its left (ψ = −90°) — then rotate the target's
+        // velocity so that ψ is off by 30°.
+        let R_ne = crate::geometry::R_nv(std::f64::consts::FRAC_PI_2, &crate::geometry::CameraMount::default());
+        let v_ned = crate::geometry::rot_z(30f64.to_radians()) * Vector3::new(3.0, 0.0, 0.0);
+        let v_e = R_ne.inverse() * v_ned;
+        let p = Vector3::new(0.0, 0.0, 5.5);
+        let on = ibvs.command(&estimate(p, v_e, R_ne, true), &hover());
+        assert!(on.angle_law_active);
+        let psi = on.psi_rad.unwrap();
+        assert!((psi - (-120f64).to_radians()).abs() < 1e-9, "{}", psi.to_degrees());
+        // ψ − ψ_exp = −30°: move left (negative camera x) relative to the target.
+        assert!(on.camera_twist[DOF_VX] - v_e.x < -0.5);
+        let unsure = ibvs.command(&estimate(p, v_e, R_ne, false), &hover());
+        assert!(!unsure.angle_law_active && unsure.psi_rad.is_some());
+        assert_eq!(unsure.camera_twist[DOF_VX], v_e.x);
+        let slow = ibvs.command(&estimate(p, v_e * 0.1, R_ne, true), &hover());
+        assert!(!slow.angle_law_active && slow.psi_rad.is_none());
+    }
+
+    #[test]
+    fn camera_frame_output_keeps_the_yaw_part_and_reports_the_rest() {
+        // Real camera pitched down 20° on a vehicle rolled 5°, yawed 30°.
+        let mount = crate::geometry::CameraMount::forward(-20f64.to_radians(), Vector3::zeros());
+        let q_nb = UnitQuaternion::from_euler_angles(5f64.to_radians(), 0.0, 30f64.to_radians());
+        let R_ne = q_nb.to_rotation_matrix() * mount.R_bc;
+        let mut est = estimate(Vector3::new(0.4, -0.1, 8.0), Vector3::new(0.5, 0.0, 1.0), R_ne, true);
+        est.frame = crate::geometry::Frame::Camera;
+        for dofs in [DofSet::Multirotor, DofSet::Paper] {
+            let out = Ibvs::new(ControllerConfig { dofs, ..ControllerConfig::default() }).unwrap().command(&est, &hover());
+            let w_ned = R_ne * out.camera_twist.fixed_rows::<3>(3);
+            assert!((out.setpoint.yaw_rate_radps - w_ned.z).abs() < 1e-12);
+            assert!((out.unrealised_w_radps - w_ned.xy().norm()).abs() < 1e-12);
+            // The tilted camera's ω_y is not pure yaw: part of the command is lost.
+            assert!(out.unrealised_w_radps > 1e-3, "{dofs:?}");
+            assert!((out.setpoint.v_ned_mps - R_ne * out.camera_twist.fixed_rows::<3>(0)).norm() < 1e-12);
+        }
     }
 
     #[test]
