@@ -76,8 +76,11 @@ impl AngleLaw {
 /// comparison with the configured one. Since `w_im / f_x = 2 tan(FOV_u/2)`, it is
 /// `d_exp · 2 tan(FOV_u/2) / FOV_u`: about 1.2 `d_exp` for the paper's 80° camera, i.e.
 /// 6.6 m/s per rad at 5.5 m — a ψ time constant `d/k` of 0.83 s. The default 1.3 m/s per
-/// rad (4.2 s) is what a prototype tracked well with; the faster paper gain turns the
-/// vehicle's velocity lag and the heading estimate's noise into orbit oscillation.
+/// rad (4.2 s) is what a prototype tracked well with on *estimated* velocities: the noise of
+/// the estimated heading reaches `v_x` multiplied by k. With the true state (the kinematic
+/// test in `tests/controller_closed_loop.rs`, 0.3 s velocity lag) both converge; the paper's
+/// gain moved the target further off-centre on the way (0.47 against 0.33 normalised,
+/// measured by setting the gain in that test).
 pub fn paper_gain_mps_per_rad(intrinsics: &Intrinsics, d_exp_m: f64) -> f64 {
     intrinsics.width_px as f64 * d_exp_m / (intrinsics.hfov_rad() * intrinsics.fx)
 }

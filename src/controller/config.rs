@@ -89,8 +89,9 @@ pub struct AngleLawConfig {
     /// Side of the target to hold the camera on.
     pub side: Side,
     /// Gain k (m/s per rad of viewing-angle error). Default 1.3: what a prototype flew well
-    /// with; the paper's own form `w_im d_exp / (FOV_u f_x)` gives 6.6 for its camera at
-    /// 5.5 m (see `angle::paper_gain_mps_per_rad`), a ψ time constant of 0.8 s against 4.2 s.
+    /// with on estimated (noisy) headings; the paper's own form `w_im d_exp / (FOV_u f_x)`
+    /// gives 6.6 for its camera at 5.5 m (see `angle::paper_gain_mps_per_rad`), a ψ time
+    /// constant `d/k` of 0.8 s against 4.2 s.
     pub gain_mps_per_rad: f64,
     /// Bound on the law's contribution to `v_x` (m/s). Default 2.0.
     pub max_mps: f64,

@@ -325,6 +325,20 @@ mod tests {
     }
 
     #[test]
+    fn zero_dt_repeats_and_long_dt_is_capped() {
+        let cfg = EnvelopeConfig::default();
+        let mut env = Envelope::new(cfg).unwrap();
+        let first = env.limit(sp(1.0, 0.0, 0.0, 0.0), &hover(), home(), DT).setpoint;
+        let again = env.limit(sp(5.0, 0.0, 0.0, 0.0), &hover(), home(), 0.0);
+        assert_eq!(again.setpoint, first);
+        assert!(again.flags.accel && !again.flags.non_finite_input);
+        // A 10 s gap allows only max_dt_s worth of change.
+        let gap = env.limit(sp(8.0, 0.0, 0.0, 0.0), &hover(), home(), 10.0);
+        let dv = gap.setpoint.v_ned_mps.x - first.v_ned_mps.x;
+        assert!((dv - cfg.max_accel_mps2 * cfg.max_dt_s).abs() < 1e-12, "{dv}");
+    }
+
+    #[test]
     fn first_call_slews_from_the_vehicle_velocity() {
         let cfg = EnvelopeConfig::default();
         let mut env = Envelope::new(cfg).unwrap();

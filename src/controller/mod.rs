@@ -12,7 +12,12 @@
 //! - `Envelope::new(cfg: EnvelopeConfig) -> Result<Envelope, ConfigError>`;
 //!   `Envelope::limit(&mut self, wanted: Setpoint, vehicle: &VehicleState, home_ned_m:
 //!   Vector3<f64>, dt_s: f64) -> Limited` (the setpoint to send and which limits acted);
-//!   `Envelope::hold(&mut self, ...)`: the zero-velocity hold, slewed.
+//!   `Envelope::hold(&mut self, vehicle: &VehicleState, home_ned_m: Vector3<f64>, dt_s: f64)
+//!   -> Limited`: the zero-velocity hold, slewed (the runtime's lost state);
+//!   `Envelope::reset(&mut self)`: forget the last output (the next call slews from the
+//!   vehicle's measured velocity).
+//! - Configuration: `[controller]` → `ControllerConfig`, `[envelope]` → `EnvelopeConfig`
+//!   (serde, `deny_unknown_fields`, every field defaulted; `Validate` names the bad key).
 //!
 //! Layout: `ibvs` (the law and the interaction matrix), `angle` (the viewing-angle law),
 //! `envelope` (the limits), `config` (serde + validation of `[controller]` and `[envelope]`).
