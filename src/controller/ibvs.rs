@@ -29,7 +29,7 @@
 //! choice that makes the feed-forward pass through untouched, as in the paper. If the linear
 //! part of `δ` exceeds `max_feedback_speed_mps`, all of `δ` is scaled down (far from the
 //! target the `1/Z` feature asks for a closing speed growing like `Z²`); then
-//! `ė = −λ k e − (1 − k) L r` with the reported `feedback_scale` k.
+//! `ė = −λ k e + (1 − k) L r` with the reported `feedback_scale` k.
 //!
 //! Reduction to the paper: with D = {v_y, v_z, ω_x, ω_y, ω_z} there are no linear
 //! components outside D and x, so `r = [v_ψ, 0, …]` and
