@@ -1,1 +1,232 @@
-//! (detection: to be written.)
+//! Detections: bounding boxes from a detector (UDP JSON) or a smart camera (MAVLink
+//! CAMERA_TRACKING_IMAGE_STATUS), validated, and the choice of the target among them.
+//!
+//! Owns: the wire format of detector datagrams, every check a detection must pass (with a
+//! counter per reason and rate-limited warnings), `Frame` (what the runtime consumes), target
+//! selection, and the tokio UDP source. Must never: depend on the estimator (selection takes
+//! the estimator's gate as a closure), let a non-finite number into a `Frame`, or treat bad
+//! input as fatal (it is counted and dropped).
+//!
+//! # Datagram format (one JSON object per UDP datagram)
+//! ```json
+//! {"t": 1765584000.120, "w": 640, "h": 480,
+//!  "detections": [{"x0": 100.0, "y0": 120.0, "x1": 420.0, "y1": 230.0,
+//!                  "score": 0.91, "class": "car", "id": 3}]}
+//! ```
+//! - `t`: capture time, UNIX seconds. Optional: without it the receipt time is used and the
+//!   frame is marked `TimeSource::Receipt`. Rounded to the microsecond (what a tlog record
+//!   carries exactly).
+//! - `w`, `h`: optional image size (px); when present they must equal the camera config.
+//! - `detections`: required; an empty list means "frame seen, no target".
+//! - Per box: `x0, y0` top-left and `x1, y1` bottom-right (px, required; rounded to `f32`
+//!   precision so a record reproduces them exactly); `score` (optional, default 1.0), `class`
+//!   (optional string), `id` (optional integer track id). Unknown keys are ignored.
+//! - Bare `NaN` / `Infinity` (what Python's `json.dumps` emits) and overflowing numbers such
+//!   as `1e999` are understood as non-finite values and counted as such, per box.
+//! - A box partly outside the image is clipped to it (counted in `boxes_clipped`); a box with
+//!   nothing inside is dropped (`OutOfImage`).
+//!
+//! # Public API
+//! - `Frame { t_capture_unix_s, t_receipt_unix_s, time_source, boxes: Vec<Candidate> }`,
+//!   `Candidate { bbox: BoxPx, score, class, id }`, `TimeSource { Capture, Receipt }`
+//! - `DetectionConfig` (serde, `Validate`), `DropReason`, `DetectionCounters`
+//! - `Validator::new(cfg, intrinsics)`, `Validator::datagram(bytes, now_unix_s) ->
+//!   Result<Frame, DropReason>`, `Validator::counters()`
+//! - `camera::frame_from_tracking_status(&CAMERA_TRACKING_IMAGE_STATUS_DATA, now, &Intrinsics)`
+//! - `select::{Selector, SelectorConfig}`: class filter, locked id, nearest inside the gate
+//! - `udp::UdpSource`: `bind(host, port)`, `local_addr()`, `run(validator, mpsc::Sender<Frame>)`
+
+use serde::{Deserialize, Serialize};
+
+use crate::camera::BoxPx;
+use crate::config::{ConfigError, Validate};
+
+pub mod camera;
+pub mod json;
+pub mod select;
+pub mod udp;
+mod warn;
+
+pub use json::Validator;
+
+/// Where a frame's time comes from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum TimeSource {
+    /// The detector's capture time (`t` in the datagram).
+    Capture,
+    /// No capture time was given: the receipt time stands in (latency unaccounted for).
+    Receipt,
+}
+
+/// One detected box.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Candidate {
+    /// Box in real-camera pixels, inside the image.
+    pub bbox: BoxPx,
+    /// Detector confidence (1.0 when not given).
+    pub score: f64,
+    /// Class label, if given.
+    pub class: Option<String>,
+    /// The detector's track id, if given.
+    pub id: Option<i64>,
+}
+
+/// One camera frame's detections.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Frame {
+    /// Capture time (companion UNIX s): the time to take the vehicle's pose at.
+    pub t_capture_unix_s: f64,
+    /// Receipt time (companion UNIX s).
+    pub t_receipt_unix_s: f64,
+    pub time_source: TimeSource,
+    /// The valid boxes; empty means the frame was seen and showed no target.
+    pub boxes: Vec<Candidate>,
+}
+
+/// Why a datagram or a box was dropped.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum DropReason {
+    /// Not JSON, or not an object.
+    Malformed,
+    /// A field has the wrong type or is missing.
+    WrongType,
+    /// NaN, ±inf or an overflowing number.
+    NonFinite,
+    /// Box with zero or negative width or height.
+    BadBox,
+    /// Box entirely outside the image.
+    OutOfImage,
+    /// `w`/`h` differ from the camera configuration.
+    SizeMismatch,
+    /// Capture time older than `max_age_s`.
+    Stale,
+    /// Capture time ahead of the companion clock by more than `max_future_s`.
+    Future,
+    /// Same capture time as the previous frame.
+    Duplicate,
+    /// Capture time before the previous frame's.
+    OutOfOrder,
+}
+
+impl DropReason {
+    pub const ALL: [DropReason; 10] = [
+        DropReason::Malformed,
+        DropReason::WrongType,
+        DropReason::NonFinite,
+        DropReason::BadBox,
+        DropReason::OutOfImage,
+        DropReason::SizeMismatch,
+        DropReason::Stale,
+        DropReason::Future,
+        DropReason::Duplicate,
+        DropReason::OutOfOrder,
+    ];
+    pub const COUNT: usize = Self::ALL.len();
+
+    pub fn index(self) -> usize {
+        self as usize
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            DropReason::Malformed => "malformed",
+            DropReason::WrongType => "wrong_type",
+            DropReason::NonFinite => "non_finite",
+            DropReason::BadBox => "bad_box",
+            DropReason::OutOfImage => "out_of_image",
+            DropReason::SizeMismatch => "size_mismatch",
+            DropReason::Stale => "stale",
+            DropReason::Future => "future",
+            DropReason::Duplicate => "duplicate",
+            DropReason::OutOfOrder => "out_of_order",
+        }
+    }
+}
+
+impl std::fmt::Display for DropReason {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// What the validator has seen.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct DetectionCounters {
+    pub frames_ok: u64,
+    /// Frames that carried no `t` and were stamped with their receipt time.
+    pub frames_receipt_time: u64,
+    pub frames_dropped: [u64; DropReason::COUNT],
+    pub boxes_ok: u64,
+    pub boxes_clipped: u64,
+    pub boxes_dropped: [u64; DropReason::COUNT],
+}
+
+impl DetectionCounters {
+    pub fn frames_dropped(&self, r: DropReason) -> u64 {
+        self.frames_dropped[r.index()]
+    }
+    pub fn boxes_dropped(&self, r: DropReason) -> u64 {
+        self.boxes_dropped[r.index()]
+    }
+    pub fn total_frames_dropped(&self) -> u64 {
+        self.frames_dropped.iter().sum()
+    }
+    pub fn total_boxes_dropped(&self) -> u64 {
+        self.boxes_dropped.iter().sum()
+    }
+}
+
+/// The detector input's configuration (`[detection]`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DetectionConfig {
+    /// Address to bind for detector datagrams. Default `127.0.0.1` (local detector only).
+    pub host: String,
+    /// UDP port. Default 14600.
+    pub port: u16,
+    /// Frames whose capture time is older than this are dropped (s). Default 0.5.
+    pub max_age_s: f64,
+    /// Tolerance for capture times ahead of our clock (s). Default 0.05.
+    pub max_future_s: f64,
+    /// Classes to consider as the target; empty = any class. Default empty.
+    pub classes: Vec<String>,
+    /// At most one warning per reason per this many seconds. Default 5.
+    pub warn_interval_s: f64,
+    /// Frames buffered between the UDP source and the runtime. Default 16.
+    pub channel_capacity: usize,
+}
+
+impl Default for DetectionConfig {
+    fn default() -> Self {
+        Self {
+            host: "127.0.0.1".into(),
+            port: 14600,
+            max_age_s: 0.5,
+            max_future_s: 0.05,
+            classes: Vec::new(),
+            warn_interval_s: 5.0,
+            channel_capacity: 16,
+        }
+    }
+}
+
+impl Validate for DetectionConfig {
+    fn validate(&self, key: &str) -> Result<(), ConfigError> {
+        if self.host.parse::<std::net::IpAddr>().is_err() {
+            return Err(ConfigError::new(
+                ConfigError::key(key, "host"),
+                format!("must be an IP address such as 127.0.0.1, got {:?}", self.host),
+            ));
+        }
+        ConfigError::in_range(key, "max_age_s", self.max_age_s, 0.001, 10.0)?;
+        ConfigError::in_range(key, "max_future_s", self.max_future_s, 0.0, 10.0)?;
+        ConfigError::in_range(key, "warn_interval_s", self.warn_interval_s, 0.0, 3600.0)?;
+        if self.channel_capacity == 0 {
+            return Err(ConfigError::new(ConfigError::key(key, "channel_capacity"), "must be at least 1"));
+        }
+        if let Some(c) = self.classes.iter().find(|c| c.trim().is_empty()) {
+            return Err(ConfigError::new(ConfigError::key(key, "classes"), format!("empty class name {c:?}")));
+        }
+        Ok(())
+    }
+}

@@ -24,3 +24,4 @@ pub mod flavour;
 pub mod frame;
 pub mod messages;
 pub mod vehicle;
+pub mod connection;

@@ -1,0 +1,396 @@
+//! Detector datagrams (UDP JSON) → validated `Frame`s.
+//!
+//! Owns: parsing the wire format (module doc of `detection`) and every validity check, with
+//! counters per reason. Must never: read a clock (`now` is an argument), panic on input, or
+//! let a non-finite number through.
+
+use serde_json::{Map, Value};
+
+use super::warn::WarnLimiter;
+use super::{Candidate, DetectionConfig, DetectionCounters, DropReason, Frame, TimeSource};
+use crate::camera::{BoxPx, Intrinsics};
+
+/// Stateful validator: it remembers the last capture time (duplicates, order) and counts.
+#[derive(Debug, Clone)]
+pub struct Validator {
+    cfg: DetectionConfig,
+    width_px: f64,
+    height_px: f64,
+    last_t_s: Option<f64>,
+    counters: DetectionCounters,
+    warn: WarnLimiter,
+}
+
+/// Rounds to the microsecond: what a tlog record carries exactly.
+fn round_us(t_s: f64) -> f64 {
+    (t_s * 1e6).round() / 1e6
+}
+
+/// Rounds to `f32` precision: what a tlog record carries exactly.
+fn round_f32(v: f64) -> f64 {
+    v as f32 as f64
+}
+
+fn non_finite_text(s: &str) -> bool {
+    let t = s.trim().trim_start_matches(['+', '-']);
+    ["nan", "inf", "infinity"].iter().any(|k| t.eq_ignore_ascii_case(k))
+        || s.trim().parse::<f64>().is_ok_and(|v| !v.is_finite())
+}
+
+/// A number field: `Ok(None)` if absent or null.
+fn number(v: Option<&Value>) -> Result<Option<f64>, DropReason> {
+    match v {
+        None | Some(Value::Null) => Ok(None),
+        Some(Value::Number(n)) => match n.as_f64() {
+            Some(x) if x.is_finite() => Ok(Some(x)),
+            _ => Err(DropReason::NonFinite),
+        },
+        Some(Value::String(s)) if non_finite_text(s) => Err(DropReason::NonFinite),
+        Some(_) => Err(DropReason::WrongType),
+    }
+}
+
+fn required(v: Option<&Value>) -> Result<f64, DropReason> {
+    number(v)?.ok_or(DropReason::WrongType)
+}
+
+/// Rewrites bare `NaN`, `Infinity`, `-Infinity` and overflowing numbers (outside strings)
+/// as JSON strings, so the parse succeeds and each value is judged where it stands.
+/// `None` if nothing needed rewriting (the input is malformed for another reason).
+fn quote_non_finite(text: &str) -> Option<String> {
+    let b = text.as_bytes();
+    let mut out = String::with_capacity(text.len() + 16);
+    let (mut i, mut copied, mut changed, mut in_str, mut esc) = (0, 0, false, false, false);
+    while i < b.len() {
+        let c = b[i];
+        if in_str {
+            match (esc, c) {
+                (true, _) => esc = false,
+                (false, b'\\') => esc = true,
+                (false, b'"') => in_str = false,
+                _ => {}
+            }
+            i += 1;
+            continue;
+        }
+        if c == b'"' {
+            in_str = true;
+            i += 1;
+            continue;
+        }
+        if c == b'-' || c == b'N' || c == b'I' || c.is_ascii_digit() {
+            let start = i;
+            while i < b.len() && (b[i].is_ascii_alphanumeric() || matches!(b[i], b'+' | b'-' | b'.')) {
+                i += 1;
+            }
+            let tok = &text[start..i];
+            if non_finite_text(tok) {
+                out.push_str(&text[copied..start]);
+                out.push('"');
+                out.push_str(tok);
+                out.push('"');
+                copied = i;
+                changed = true;
+            }
+            continue;
+        }
+        i += 1;
+    }
+    out.push_str(&text[copied..]);
+    changed.then_some(out)
+}
+
+fn parse_object(bytes: &[u8]) -> Result<Map<String, Value>, DropReason> {
+    let value = match serde_json::from_slice::<Value>(bytes) {
+        Ok(v) => v,
+        Err(_) => {
+            let text = std::str::from_utf8(bytes).map_err(|_| DropReason::Malformed)?;
+            let fixed = quote_non_finite(text).ok_or(DropReason::Malformed)?;
+            serde_json::from_str::<Value>(&fixed).map_err(|_| DropReason::Malformed)?
+        }
+    };
+    match value {
+        Value::Object(m) => Ok(m),
+        _ => Err(DropReason::Malformed),
+    }
+}
+
+impl Validator {
+    pub fn new(cfg: DetectionConfig, intrinsics: &Intrinsics) -> Self {
+        let warn = WarnLimiter::new(cfg.warn_interval_s);
+        Self {
+            cfg,
+            width_px: intrinsics.width_px as f64,
+            height_px: intrinsics.height_px as f64,
+            last_t_s: None,
+            counters: DetectionCounters::default(),
+            warn,
+        }
+    }
+
+    pub fn config(&self) -> &DetectionConfig {
+        &self.cfg
+    }
+
+    pub fn counters(&self) -> DetectionCounters {
+        self.counters
+    }
+
+    pub(crate) fn counters_mut(&mut self) -> &mut DetectionCounters {
+        &mut self.counters
+    }
+
+    /// The configured image size (px).
+    pub fn image_size(&self) -> (f64, f64) {
+        (self.width_px, self.height_px)
+    }
+
+    fn drop_frame(&mut self, reason: DropReason, detail: &str, now_s: f64) -> DropReason {
+        self.counters.frames_dropped[reason.index()] += 1;
+        self.warn.warn("detection frame", reason, detail, now_s);
+        reason
+    }
+
+    fn drop_box(&mut self, reason: DropReason, now_s: f64) {
+        self.counters.boxes_dropped[reason.index()] += 1;
+        self.warn.warn("detection box", reason, "", now_s);
+    }
+
+    /// Parses and validates one datagram received at `now_unix_s`.
+    pub fn datagram(&mut self, bytes: &[u8], now_unix_s: f64) -> Result<Frame, DropReason> {
+        let obj = match parse_object(bytes) {
+            Ok(o) => o,
+            Err(r) => return Err(self.drop_frame(r, "not a JSON object", now_unix_s)),
+        };
+        let t = match number(obj.get("t")) {
+            Ok(t) => t,
+            Err(r) => return Err(self.drop_frame(r, "field `t`", now_unix_s)),
+        };
+        if let Err(r) = self.check_size(&obj) {
+            return Err(self.drop_frame(r, "fields `w`/`h` (image size)", now_unix_s));
+        }
+        let Some(Value::Array(list)) = obj.get("detections") else {
+            return Err(self.drop_frame(DropReason::WrongType, "field `detections` must be a list", now_unix_s));
+        };
+        let (t_capture, source) = match t {
+            Some(t) => (round_us(t), TimeSource::Capture),
+            None => (round_us(now_unix_s), TimeSource::Receipt),
+        };
+        if let Err(r) = self.check_time(t_capture, now_unix_s) {
+            return Err(self.drop_frame(r, &format!("capture time {t_capture:.6} at {now_unix_s:.6}"), now_unix_s));
+        }
+        let mut boxes = Vec::with_capacity(list.len());
+        for item in list {
+            match self.candidate(item) {
+                Ok(c) => boxes.push(c),
+                Err(r) => self.drop_box(r, now_unix_s),
+            }
+        }
+        Ok(self.accept(t_capture, now_unix_s, source, boxes))
+    }
+
+    /// Counts and stamps a frame that passed every check (also used by the camera source).
+    pub(crate) fn accept(&mut self, t_capture: f64, now_s: f64, source: TimeSource, boxes: Vec<Candidate>) -> Frame {
+        self.last_t_s = Some(t_capture);
+        self.counters.frames_ok += 1;
+        self.counters.boxes_ok += boxes.len() as u64;
+        if source == TimeSource::Receipt {
+            self.counters.frames_receipt_time += 1;
+        }
+        Frame { t_capture_unix_s: t_capture, t_receipt_unix_s: now_s, time_source: source, boxes }
+    }
+
+    fn check_size(&self, obj: &Map<String, Value>) -> Result<(), DropReason> {
+        for (key, want) in [("w", self.width_px), ("h", self.height_px)] {
+            if let Some(v) = number(obj.get(key))? {
+                if v != want {
+                    return Err(DropReason::SizeMismatch);
+                }
+            }
+        }
+        Ok(())
+    }
+
+    pub(crate) fn check_time(&self, t_capture: f64, now_s: f64) -> Result<(), DropReason> {
+        if now_s - t_capture > self.cfg.max_age_s {
+            return Err(DropReason::Stale);
+        }
+        if t_capture - now_s > self.cfg.max_future_s {
+            return Err(DropReason::Future);
+        }
+        match self.last_t_s {
+            Some(last) if t_capture == last => Err(DropReason::Duplicate),
+            Some(last) if t_capture < last => Err(DropReason::OutOfOrder),
+            _ => Ok(()),
+        }
+    }
+
+    /// A box in pixels, clipped to the image; counts clipping.
+    pub(crate) fn checked_box(&mut self, b: BoxPx) -> Result<BoxPx, DropReason> {
+        if ![b.x0, b.y0, b.x1, b.y1].iter().all(|v| v.is_finite()) {
+            return Err(DropReason::NonFinite);
+        }
+        if !b.is_well_formed() {
+            return Err(DropReason::BadBox);
+        }
+        let clipped = b.clipped(self.width_px, self.height_px).ok_or(DropReason::OutOfImage)?;
+        if clipped != b {
+            self.counters.boxes_clipped += 1;
+        }
+        Ok(clipped)
+    }
+
+    fn candidate(&mut self, item: &Value) -> Result<Candidate, DropReason> {
+        let Value::Object(o) = item else { return Err(DropReason::WrongType) };
+        let coord = |k: &str| required(o.get(k)).map(round_f32);
+        let b = BoxPx { x0: coord("x0")?, y0: coord("y0")?, x1: coord("x1")?, y1: coord("y1")? };
+        let score = number(o.get("score"))?.map_or(1.0, round_f32);
+        let class = match o.get("class") {
+            None | Some(Value::Null) => None,
+            Some(Value::String(s)) => Some(s.clone()),
+            Some(_) => return Err(DropReason::WrongType),
+        };
+        let id = match number(o.get("id"))? {
+            None => None,
+            Some(v) if v.fract() == 0.0 && v.abs() < 9.0e15 => Some(v as i64),
+            Some(_) => return Err(DropReason::WrongType),
+        };
+        let bbox = self.checked_box(b)?;
+        Ok(Candidate { bbox, score, class, id })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const NOW: f64 = 1_765_584_000.2;
+
+    fn validator() -> Validator {
+        Validator::new(DetectionConfig::default(), &Intrinsics::default())
+    }
+
+    fn dgram(t: f64, boxes: &str) -> Vec<u8> {
+        format!(r#"{{"t": {t}, "w": 640, "h": 480, "detections": [{boxes}]}}"#).into_bytes()
+    }
+
+    const GOOD: &str = r#"{"x0": 100.0, "y0": 120.0, "x1": 420.0, "y1": 230.0, "score": 0.91, "class": "car", "id": 3}"#;
+
+    #[test]
+    fn a_good_datagram_becomes_a_frame() {
+        let mut v = validator();
+        let f = v.datagram(&dgram(NOW - 0.08, GOOD), NOW).unwrap();
+        assert_eq!(f.time_source, TimeSource::Capture);
+        assert!((f.t_capture_unix_s - (NOW - 0.08)).abs() < 1e-6);
+        assert_eq!(f.boxes.len(), 1);
+        let c = &f.boxes[0];
+        assert_eq!(c.bbox, BoxPx { x0: 100.0, y0: 120.0, x1: 420.0, y1: 230.0 });
+        assert_eq!((c.score as f32, c.class.as_deref(), c.id), (0.91, Some("car"), Some(3)));
+        assert_eq!(v.counters().frames_ok, 1);
+        assert_eq!(v.counters().boxes_ok, 1);
+    }
+
+    #[test]
+    fn empty_list_is_a_frame_without_target_and_missing_t_uses_receipt_time() {
+        let mut v = validator();
+        let f = v.datagram(br#"{"detections": []}"#, NOW).unwrap();
+        assert!(f.boxes.is_empty());
+        assert_eq!(f.time_source, TimeSource::Receipt);
+        assert_eq!(f.t_capture_unix_s, round_us(NOW));
+        assert_eq!(v.counters().frames_receipt_time, 1);
+    }
+
+    #[test]
+    fn frame_level_failures_are_counted_by_reason() {
+        let cases: &[(&[u8], DropReason)] = &[
+            (b"not json", DropReason::Malformed),
+            (b"[1, 2]", DropReason::Malformed),
+            (br#"{"t": 1.0}"#, DropReason::WrongType),
+            (br#"{"t": "soon", "detections": []}"#, DropReason::WrongType),
+            (br#"{"t": "NaN", "detections": []}"#, DropReason::NonFinite),
+            (br#"{"t": NaN, "detections": []}"#, DropReason::NonFinite),
+            (br#"{"t": 1e999, "detections": []}"#, DropReason::NonFinite),
+            (br#"{"w": 1280, "h": 720, "detections": []}"#, DropReason::SizeMismatch),
+            (br#"{"w": "640", "detections": []}"#, DropReason::WrongType),
+            (br#"{"detections": {}}"#, DropReason::WrongType),
+        ];
+        for (input, reason) in cases {
+            let mut v = validator();
+            assert_eq!(v.datagram(input, NOW), Err(*reason), "{}", String::from_utf8_lossy(input));
+            assert_eq!(v.counters().frames_dropped(*reason), 1);
+            assert_eq!(v.counters().total_frames_dropped(), 1);
+            assert_eq!(v.counters().frames_ok, 0);
+        }
+    }
+
+    #[test]
+    fn stale_future_duplicate_and_out_of_order_times() {
+        let mut v = validator();
+        assert_eq!(v.datagram(&dgram(NOW - 0.6, GOOD), NOW), Err(DropReason::Stale));
+        assert_eq!(v.datagram(&dgram(NOW + 0.2, GOOD), NOW), Err(DropReason::Future));
+        assert!(v.datagram(&dgram(NOW + 0.01, GOOD), NOW).is_ok(), "within the future tolerance");
+        assert_eq!(v.datagram(&dgram(NOW + 0.01, GOOD), NOW + 0.02), Err(DropReason::Duplicate));
+        assert_eq!(v.datagram(&dgram(NOW - 0.1, GOOD), NOW + 0.02), Err(DropReason::OutOfOrder));
+        assert!(v.datagram(&dgram(NOW + 0.03, GOOD), NOW + 0.04).is_ok());
+        let c = v.counters();
+        for r in [DropReason::Stale, DropReason::Future, DropReason::Duplicate, DropReason::OutOfOrder] {
+            assert_eq!(c.frames_dropped(r), 1, "{r}");
+        }
+        assert_eq!(c.frames_ok, 2);
+    }
+
+    #[test]
+    fn bad_boxes_are_dropped_and_good_ones_kept() {
+        let boxes = [
+            GOOD,
+            r#"{"x0": 10, "y0": 10, "x1": 10, "y1": 50}"#,           // empty
+            r#"{"x0": 50, "y0": 10, "x1": 10, "y1": 50}"#,           // inverted
+            r#"{"x0": 700, "y0": 10, "x1": 800, "y1": 50}"#,         // outside
+            r#"{"x0": NaN, "y0": 10, "x1": 20, "y1": 50}"#,          // bare NaN
+            r#"{"x0": "inf", "y0": 10, "x1": 20, "y1": 50}"#,        // string inf
+            r#"{"x0": 1e999, "y0": 10, "x1": 20, "y1": 50}"#,        // overflow
+            r#"{"x0": "1", "y0": 10, "x1": 20, "y1": 50}"#,          // string number
+            r#"{"y0": 10, "x1": 20, "y1": 50}"#,                     // missing
+            r#"{"x0": 1, "y0": 10, "x1": 20, "y1": 50, "id": 2.5}"#, // fractional id
+            r#"{"x0": 1, "y0": 10, "x1": 20, "y1": 50, "class": 7}"#,
+            r#"{"x0": 1, "y0": 10, "x1": 20, "y1": 50, "score": "NaN"}"#,
+            r#"42"#,
+            r#"{"x0": -20, "y0": 400, "x1": 40, "y1": 500, "class": "car"}"#, // clipped, kept
+        ]
+        .join(", ");
+        let mut v = validator();
+        let f = v.datagram(&dgram(NOW - 0.01, &boxes), NOW).unwrap();
+        assert_eq!(f.boxes.len(), 2);
+        assert_eq!(f.boxes[1].bbox, BoxPx { x0: 0.0, y0: 400.0, x1: 40.0, y1: 480.0 });
+        assert_eq!(f.boxes[1].score, 1.0);
+        let c = v.counters();
+        assert_eq!(c.boxes_dropped(DropReason::BadBox), 2);
+        assert_eq!(c.boxes_dropped(DropReason::OutOfImage), 1);
+        assert_eq!(c.boxes_dropped(DropReason::NonFinite), 4);
+        assert_eq!(c.boxes_dropped(DropReason::WrongType), 5);
+        assert_eq!(c.boxes_clipped, 1);
+        assert_eq!(c.boxes_ok, 2);
+    }
+
+    #[test]
+    fn quoting_leaves_strings_alone() {
+        assert_eq!(quote_non_finite(r#"{"a": "NaN and \"Infinity\"", "b": NaN}"#).unwrap(),
+            r#"{"a": "NaN and \"Infinity\"", "b": "NaN"}"#);
+        assert_eq!(quote_non_finite(r#"{"a": -Infinity, "b": 1e999, "c": 1.5e3}"#).unwrap(),
+            r#"{"a": "-Infinity", "b": "1e999", "c": 1.5e3}"#);
+        assert!(quote_non_finite(r#"{"a": tru}"#).is_none());
+    }
+
+    #[test]
+    fn coordinates_are_rounded_to_what_a_record_carries() {
+        let mut v = validator();
+        let b = r#"{"x0": 100.123456789, "y0": 120.0, "x1": 420.0, "y1": 230.0}"#;
+        let f = v.datagram(&dgram(NOW - 0.0123456789, b), NOW).unwrap();
+        assert_eq!(f.boxes[0].bbox.x0, 100.123456789f32 as f64);
+        // A whole number of microseconds (serde_json's float parsing may be 1 ulp off, so
+        // compare within a microsecond), which a record's u64 µs reproduces bit for bit.
+        let us = (f.t_capture_unix_s * 1e6).round();
+        assert_eq!(us / 1e6, f.t_capture_unix_s);
+        assert!((f.t_capture_unix_s - (NOW - 0.0123456789)).abs() <= 1e-6);
+    }
+}

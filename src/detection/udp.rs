@@ -1,0 +1,120 @@
+//! The tokio UDP source of detector datagrams.
+//!
+//! Owns: the socket, the receive loop, and the hand-off of validated frames to the runtime
+//! through an `mpsc` channel. Must never: block the runtime (a full channel drops the newest
+//! frame and counts it), or bind anything but the configured address.
+//!
+//! # API
+//! - `UdpSource::bind(cfg, &Intrinsics) -> io::Result<UdpSource>` (binds `cfg.host:cfg.port`;
+//!   port 0 picks a free port, see `local_addr()`)
+//! - `UdpSource::next_frame(&mut self) -> io::Result<Frame>`: the next valid frame (drops are
+//!   counted); cancel-safe (the only await is the socket's `recv_from`)
+//! - `UdpSource::spawn(self) -> (mpsc::Receiver<Frame>, SourceHandle)`: runs the loop in a
+//!   task; `SourceHandle::counters()` gives the validator's counters plus `channel_full`.
+
+use std::net::SocketAddr;
+use std::sync::{Arc, Mutex};
+
+use tokio::net::UdpSocket;
+use tokio::sync::mpsc;
+
+use super::{DetectionConfig, DetectionCounters, Frame, Validator};
+use crate::camera::Intrinsics;
+use crate::link::connection::unix_now_s;
+
+/// Counters of a running source.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct SourceCounters {
+    pub validation: DetectionCounters,
+    /// Valid frames dropped because the runtime had not consumed the previous ones.
+    pub channel_full: u64,
+    /// Socket errors (each is logged; the loop continues).
+    pub socket_errors: u64,
+}
+
+pub struct UdpSource {
+    socket: UdpSocket,
+    validator: Validator,
+    buf: Vec<u8>,
+    socket_errors: u64,
+}
+
+/// Handle on a spawned source.
+pub struct SourceHandle {
+    counters: Arc<Mutex<SourceCounters>>,
+    pub task: tokio::task::JoinHandle<()>,
+}
+
+impl SourceHandle {
+    pub fn counters(&self) -> SourceCounters {
+        *self.counters.lock().unwrap_or_else(|e| e.into_inner())
+    }
+}
+
+impl UdpSource {
+    pub async fn bind(cfg: DetectionConfig, intrinsics: &Intrinsics) -> std::io::Result<UdpSource> {
+        let socket = UdpSocket::bind((cfg.host.as_str(), cfg.port)).await?;
+        Ok(UdpSource { socket, validator: Validator::new(cfg, intrinsics), buf: vec![0; 65_536], socket_errors: 0 })
+    }
+
+    pub fn local_addr(&self) -> std::io::Result<SocketAddr> {
+        self.socket.local_addr()
+    }
+
+    pub fn counters(&self) -> DetectionCounters {
+        self.validator.counters()
+    }
+
+    /// One datagram: `Some(frame)` if it validates, `None` if it was dropped (counted).
+    pub async fn recv_one(&mut self) -> std::io::Result<Option<Frame>> {
+        let n = match self.socket.recv_from(&mut self.buf).await {
+            Ok((n, _peer)) => n,
+            // ICMP port-unreachable from an earlier send shows up here on some systems.
+            Err(e) if matches!(e.kind(), std::io::ErrorKind::ConnectionReset | std::io::ErrorKind::ConnectionRefused) => {
+                self.socket_errors += 1;
+                return Ok(None);
+            }
+            Err(e) => return Err(e),
+        };
+        Ok(self.validator.datagram(&self.buf[..n], unix_now_s()).ok())
+    }
+
+    /// The next datagram that validates.
+    pub async fn next_frame(&mut self) -> std::io::Result<Frame> {
+        loop {
+            if let Some(frame) = self.recv_one().await? {
+                return Ok(frame);
+            }
+        }
+    }
+
+    /// Runs the receive loop in a task, sending frames to the returned channel.
+    pub fn spawn(mut self) -> (mpsc::Receiver<Frame>, SourceHandle) {
+        let (tx, rx) = mpsc::channel(self.validator.config().channel_capacity);
+        let counters = Arc::new(Mutex::new(SourceCounters::default()));
+        let shared = counters.clone();
+        let task = tokio::spawn(async move {
+            let mut channel_full = 0;
+            loop {
+                let outcome = match self.recv_one().await {
+                    Ok(Some(frame)) => tx.try_send(frame),
+                    Ok(None) => Ok(()),
+                    Err(e) => {
+                        tracing::error!("detection socket failed: {e}");
+                        self.socket_errors += 1;
+                        tokio::time::sleep(std::time::Duration::from_millis(100)).await;
+                        Ok(())
+                    }
+                };
+                match outcome {
+                    Err(mpsc::error::TrySendError::Full(_)) => channel_full += 1,
+                    Err(mpsc::error::TrySendError::Closed(_)) => return,
+                    Ok(()) => {}
+                }
+                let mut c = shared.lock().unwrap_or_else(|e| e.into_inner());
+                *c = SourceCounters { validation: self.validator.counters(), channel_full, socket_errors: self.socket_errors };
+            }
+        });
+        (rx, SourceHandle { counters, task })
+    }
+}
