@@ -1,4 +1,54 @@
-//! (connection: being written; only the clock helpers so far.)
+//! The MAVLink connection: sockets and serial ports, nothing else.
+//!
+//! Owns: opening the transport named by a URL, moving bytes, our MAVLink 2 header (system id
+//! = the vehicle's, component 191, our own sequence counter) and signing outgoing frames.
+//! Must never: decide what to send or when (the runtime does), or hide bad input (framing
+//! and policy are counted by `frame::FrameParser` and `inbound::InboundFilter`).
+//!
+//! # URLs (as rust-mavlink spells them)
+//! - `udpin:HOST:PORT`: bind `HOST:PORT`, reply to the last peer a valid frame came from
+//!   (PX4 SITL offboard: `udpin:0.0.0.0:14540`). Until a frame arrives there is no peer:
+//!   `send` returns `LinkError::NoPeerYet` (transient, `is_transient()`).
+//! - `udpout:HOST:PORT`: send to `HOST:PORT` from an ephemeral port (bound on 127.0.0.1 for a
+//!   loopback destination, else on the unspecified address); receive on that port.
+//! - `tcpout:HOST:PORT`: connect to a TCP server (ArduPilot SITL: `tcpout:127.0.0.1:5760`).
+//! - `serial:PORT:BAUD`: a serial port, 8N1, no flow control (`serial:/dev/ttyAMA0:921600`).
+//!
+//! # Why not `mavlink::connect_async`
+//! The crate's connections retry every parse error inside `recv` (UDP, serial), so garbage
+//! and CRC failures are invisible, and `recv_raw` drops frames outside the dialect silently.
+//! We open the sockets with tokio (serial with tokio-serial, which the crate uses too), feed
+//! the bytes to our sans-IO `FrameParser` (datagram boundaries respected for UDP), and use
+//! the crate for CRC, message encoding/decoding and signing only.
+//!
+//! # Public API
+//! - `LinkConfig` (serde, `Validate`), `LinkAddress::parse(url)`
+//! - `open(&LinkConfig) -> Result<(LinkRx, LinkTx), LinkError>`
+//! - `LinkRx::recv(&mut self) -> Result<Received, LinkError>`: the next accepted frame,
+//!   decoded, with its exact bytes and receipt time. **Cancel-safe** (its only await is the
+//!   transport read; use it in `tokio::select!`). `counters() -> RxCounters`,
+//!   `autopilot_system_id()`.
+//! - `LinkTx::send(&mut self, &MavMessage) -> Result<SentFrame, LinkError>`: the exact bytes
+//!   sent and the send time (for the tlog). `system_id()`, `target() -> Option<Target>`
+//!   (the autopilot, once known), `counters() -> TxCounters`.
+//! - `unix_now_us()`, `unix_now_s()`: the companion wall clock used for every timestamp.
+
+use std::net::{IpAddr, Ipv4Addr, Ipv6Addr, SocketAddr};
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicU16, Ordering};
+use std::sync::{Arc, Mutex};
+
+use mavlink::dialects::ardupilotmega::MavMessage;
+use mavlink::{MAVLinkV2MessageRaw, MavHeader, SigningConfig, SigningData};
+use serde::{Deserialize, Serialize};
+use tokio::io::{AsyncRead, AsyncReadExt, AsyncWrite, AsyncWriteExt};
+use tokio::net::{TcpStream, UdpSocket};
+
+use super::frame::{FrameParser, ParserStats, RawFrame};
+use super::inbound::{InboundCounters, InboundFilter, InboundPolicy};
+use super::messages::{Target, AUTOPILOT_COMPONENT_ID, OUR_COMPONENT_ID};
+use super::signing::{load_key, SigningKeyError};
+use crate::config::{ConfigError, Validate};
 
 /// Companion wall clock: microseconds since the UNIX epoch (0 if the clock is before 1970).
 pub fn unix_now_us() -> u64 {
@@ -8,4 +58,474 @@ pub fn unix_now_us() -> u64 {
 /// Companion wall clock: seconds since the UNIX epoch.
 pub fn unix_now_s() -> f64 {
     unix_now_us() as f64 * 1e-6
+}
+
+/// The link section of the configuration (`[link]`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LinkConfig {
+    /// Connection URL (module doc). Default `udpin:0.0.0.0:14540` (PX4 SITL offboard port).
+    pub url: String,
+    /// The autopilot's system id; unset: the first autopilot heard (HEARTBEAT with
+    /// autopilot ≠ INVALID from component `autopilot_component_id`).
+    pub autopilot_system_id: Option<u8>,
+    /// The autopilot's component id. Default 1.
+    pub autopilot_component_id: u8,
+    /// MAVLink 2 signing key file (32 raw bytes or 64 hex characters); unset: no signing.
+    pub signing_key_file: Option<PathBuf>,
+    /// Drop every unsigned incoming frame (needs `signing_key_file`). Default false.
+    pub require_signed: bool,
+    /// Link id in our signatures. Default 0.
+    pub signing_link_id: u8,
+}
+
+impl Default for LinkConfig {
+    fn default() -> Self {
+        Self {
+            url: "udpin:0.0.0.0:14540".into(),
+            autopilot_system_id: None,
+            autopilot_component_id: AUTOPILOT_COMPONENT_ID,
+            signing_key_file: None,
+            require_signed: false,
+            signing_link_id: 0,
+        }
+    }
+}
+
+impl Validate for LinkConfig {
+    fn validate(&self, key: &str) -> Result<(), ConfigError> {
+        LinkAddress::parse(&self.url).map_err(|reason| ConfigError::new(ConfigError::key(key, "url"), reason))?;
+        if self.require_signed && self.signing_key_file.is_none() {
+            return Err(ConfigError::new(
+                ConfigError::key(key, "require_signed"),
+                "needs `signing_key_file`: without a key no frame can be verified",
+            ));
+        }
+        if self.autopilot_system_id == Some(0) {
+            return Err(ConfigError::new(ConfigError::key(key, "autopilot_system_id"), "0 is the broadcast id, not a system"));
+        }
+        Ok(())
+    }
+}
+
+/// A parsed connection URL.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum LinkAddress {
+    UdpIn { host: String, port: u16 },
+    UdpOut { host: String, port: u16 },
+    TcpOut { host: String, port: u16 },
+    Serial { port: String, baud: u32 },
+}
+
+fn host_port(rest: &str, url: &str) -> Result<(String, u16), String> {
+    let (host, port) = rest.rsplit_once(':').ok_or_else(|| format!("{url:?}: expected HOST:PORT after the scheme"))?;
+    let port: u16 = port.parse().map_err(|_| format!("{url:?}: port {port:?} is not a number 0..65535"))?;
+    let host = host.trim_start_matches('[').trim_end_matches(']');
+    if host.is_empty() {
+        return Err(format!("{url:?}: empty host"));
+    }
+    Ok((host.to_owned(), port))
+}
+
+impl LinkAddress {
+    pub fn parse(url: &str) -> Result<LinkAddress, String> {
+        let (scheme, rest) = url.split_once(':').ok_or_else(|| format!("{url:?}: expected SCHEME:…"))?;
+        match scheme {
+            "udpin" => {
+                let (host, port) = host_port(rest, url)?;
+                host.parse::<IpAddr>().map_err(|_| format!("{url:?}: udpin needs an IP address to bind, got {host:?}"))?;
+                Ok(LinkAddress::UdpIn { host, port })
+            }
+            "udpout" => host_port(rest, url).map(|(host, port)| LinkAddress::UdpOut { host, port }),
+            "tcpout" => host_port(rest, url).map(|(host, port)| LinkAddress::TcpOut { host, port }),
+            "serial" => {
+                let (port, baud) = rest.rsplit_once(':').ok_or_else(|| format!("{url:?}: expected serial:PORT:BAUD"))?;
+                let baud: u32 = baud.parse().map_err(|_| format!("{url:?}: baud rate {baud:?} is not a number"))?;
+                if port.is_empty() || baud == 0 {
+                    return Err(format!("{url:?}: expected serial:PORT:BAUD"));
+                }
+                Ok(LinkAddress::Serial { port: port.to_owned(), baud })
+            }
+            other => Err(format!("{url:?}: unknown scheme {other:?} (udpin, udpout, tcpout, serial)")),
+        }
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum LinkError {
+    #[error("bad link URL: {0}")]
+    Url(String),
+    #[error("cannot open {url}: {source}")]
+    Open { url: String, source: std::io::Error },
+    #[error(transparent)]
+    Key(#[from] SigningKeyError),
+    #[error("link I/O: {0}")]
+    Io(#[from] std::io::Error),
+    #[error("the link was closed by the other end")]
+    Closed,
+    #[error("no peer yet: nothing sent until the autopilot has been heard on this udpin link")]
+    NoPeerYet,
+}
+
+impl LinkError {
+    /// Errors after which the link is still usable (retry later).
+    pub fn is_transient(&self) -> bool {
+        match self {
+            LinkError::NoPeerYet => true,
+            LinkError::Io(e) => matches!(
+                e.kind(),
+                std::io::ErrorKind::ConnectionRefused | std::io::ErrorKind::ConnectionReset | std::io::ErrorKind::WouldBlock
+            ),
+            _ => false,
+        }
+    }
+}
+
+/// A frame accepted from the link.
+#[derive(Debug, Clone)]
+pub struct Received {
+    /// Receipt time, UNIX µs (companion clock).
+    pub t_unix_us: u64,
+    /// The exact bytes received.
+    pub frame: RawFrame,
+    pub header: MavHeader,
+    pub msg: MavMessage,
+    /// From the autopilot component (not a camera or another component of its system).
+    pub from_autopilot: bool,
+}
+
+/// A frame we sent.
+#[derive(Debug, Clone, Copy)]
+pub struct SentFrame {
+    /// Send time, UNIX µs.
+    pub t_unix_us: u64,
+    /// The exact bytes sent.
+    pub frame: RawFrame,
+}
+
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct RxCounters {
+    pub bytes: u64,
+    pub datagrams: u64,
+    pub parser: ParserStats,
+    pub inbound: InboundCounters,
+}
+
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct TxCounters {
+    pub frames: u64,
+    pub bytes: u64,
+    pub no_peer: u64,
+    pub errors: u64,
+}
+
+/// State both halves see: the autopilot's id and, for udpin, where to reply.
+struct Shared {
+    /// Autopilot system id, or `NO_AUTOPILOT`.
+    autopilot: AtomicU16,
+    peer: Mutex<Option<SocketAddr>>,
+}
+
+const NO_AUTOPILOT: u16 = u16::MAX;
+
+impl Shared {
+    fn autopilot(&self) -> Option<u8> {
+        u8::try_from(self.autopilot.load(Ordering::Relaxed)).ok()
+    }
+    fn peer(&self) -> Option<SocketAddr> {
+        *self.peer.lock().unwrap_or_else(|e| e.into_inner())
+    }
+    fn set_peer(&self, p: SocketAddr) {
+        *self.peer.lock().unwrap_or_else(|e| e.into_inner()) = Some(p);
+    }
+}
+
+type BoxRead = Box<dyn AsyncRead + Send + Unpin>;
+type BoxWrite = Box<dyn AsyncWrite + Send + Unpin>;
+
+enum RxTransport {
+    Udp { socket: Arc<UdpSocket>, track_peer: bool },
+    Stream(BoxRead),
+}
+
+enum TxTransport {
+    UdpIn(Arc<UdpSocket>),
+    UdpOut { socket: Arc<UdpSocket>, dest: SocketAddr },
+    Stream(BoxWrite),
+}
+
+pub struct LinkRx {
+    transport: RxTransport,
+    parser: FrameParser,
+    filter: InboundFilter,
+    shared: Arc<Shared>,
+    buf: Vec<u8>,
+    last_src: Option<SocketAddr>,
+    counters: RxCounters,
+}
+
+pub struct LinkTx {
+    transport: TxTransport,
+    shared: Arc<Shared>,
+    signing: Option<Arc<SigningData>>,
+    configured_system: Option<u8>,
+    autopilot_component: u8,
+    seq: u8,
+    counters: TxCounters,
+}
+
+async fn resolve(host: &str, port: u16, url: &str) -> Result<SocketAddr, LinkError> {
+    let open_err = |source| LinkError::Open { url: url.to_owned(), source };
+    let mut addrs = tokio::net::lookup_host((host, port)).await.map_err(open_err)?;
+    addrs.next().ok_or_else(|| {
+        open_err(std::io::Error::new(std::io::ErrorKind::NotFound, format!("{host} resolves to nothing")))
+    })
+}
+
+/// The local address to send from towards `dest`.
+fn send_from(dest: &SocketAddr) -> SocketAddr {
+    let ip = match dest.ip() {
+        IpAddr::V4(a) if a.is_loopback() => IpAddr::V4(Ipv4Addr::LOCALHOST),
+        IpAddr::V4(_) => IpAddr::V4(Ipv4Addr::UNSPECIFIED),
+        IpAddr::V6(a) if a.is_loopback() => IpAddr::V6(Ipv6Addr::LOCALHOST),
+        IpAddr::V6(_) => IpAddr::V6(Ipv6Addr::UNSPECIFIED),
+    };
+    SocketAddr::new(ip, 0)
+}
+
+async fn open_transport(addr: &LinkAddress, url: &str) -> Result<(RxTransport, TxTransport), LinkError> {
+    let open_err = |source| LinkError::Open { url: url.to_owned(), source };
+    Ok(match addr {
+        LinkAddress::UdpIn { host, port } => {
+            let socket = Arc::new(UdpSocket::bind((host.as_str(), *port)).await.map_err(open_err)?);
+            (RxTransport::Udp { socket: socket.clone(), track_peer: true }, TxTransport::UdpIn(socket))
+        }
+        LinkAddress::UdpOut { host, port } => {
+            let dest = resolve(host, *port, url).await?;
+            let socket = Arc::new(UdpSocket::bind(send_from(&dest)).await.map_err(open_err)?);
+            (RxTransport::Udp { socket: socket.clone(), track_peer: false }, TxTransport::UdpOut { socket, dest })
+        }
+        LinkAddress::TcpOut { host, port } => {
+            let stream = TcpStream::connect((host.as_str(), *port)).await.map_err(open_err)?;
+            stream.set_nodelay(true).map_err(open_err)?;
+            let (r, w) = stream.into_split();
+            (RxTransport::Stream(Box::new(r)), TxTransport::Stream(Box::new(w)))
+        }
+        LinkAddress::Serial { port, baud } => {
+            use tokio_serial::SerialPortBuilderExt;
+            let stream = tokio_serial::new(port, *baud)
+                .data_bits(tokio_serial::DataBits::Eight)
+                .parity(tokio_serial::Parity::None)
+                .stop_bits(tokio_serial::StopBits::One)
+                .flow_control(tokio_serial::FlowControl::None)
+                .open_native_async()
+                .map_err(|e| open_err(std::io::Error::other(e)))?;
+            let (r, w) = tokio::io::split(stream);
+            (RxTransport::Stream(Box::new(r)), TxTransport::Stream(Box::new(w)))
+        }
+    })
+}
+
+/// Opens the link described by `cfg` (loads the signing key, opens the transport).
+pub async fn open(cfg: &LinkConfig) -> Result<(LinkRx, LinkTx), LinkError> {
+    let addr = LinkAddress::parse(&cfg.url).map_err(LinkError::Url)?;
+    let signing = match &cfg.signing_key_file {
+        Some(path) => {
+            let key = load_key(path)?;
+            let config = SigningConfig::new(key, cfg.signing_link_id, true, !cfg.require_signed);
+            Some(Arc::new(SigningData::from_config(config)))
+        }
+        None => None,
+    };
+    let (rx_t, tx_t) = open_transport(&addr, &cfg.url).await?;
+    let shared = Arc::new(Shared {
+        autopilot: AtomicU16::new(cfg.autopilot_system_id.map_or(NO_AUTOPILOT, u16::from)),
+        peer: Mutex::new(None),
+    });
+    let policy = InboundPolicy {
+        autopilot_system_id: cfg.autopilot_system_id,
+        autopilot_component_id: cfg.autopilot_component_id,
+        require_signed: cfg.require_signed,
+    };
+    let rx = LinkRx {
+        transport: rx_t,
+        parser: FrameParser::new(),
+        filter: InboundFilter::new(policy, signing.clone()),
+        shared: shared.clone(),
+        buf: vec![0u8; 65_536],
+        last_src: None,
+        counters: RxCounters::default(),
+    };
+    let tx = LinkTx {
+        transport: tx_t,
+        shared,
+        signing,
+        configured_system: cfg.autopilot_system_id,
+        autopilot_component: cfg.autopilot_component_id,
+        seq: 0,
+        counters: TxCounters::default(),
+    };
+    Ok((rx, tx))
+}
+
+impl LinkRx {
+    pub fn counters(&self) -> RxCounters {
+        RxCounters { parser: self.parser.stats(), inbound: self.filter.counters(), ..self.counters }
+    }
+
+    pub fn autopilot_system_id(&self) -> Option<u8> {
+        self.filter.autopilot_system_id()
+    }
+
+    /// The local address (UDP transports).
+    pub fn local_addr(&self) -> Option<SocketAddr> {
+        match &self.transport {
+            RxTransport::Udp { socket, .. } => socket.local_addr().ok(),
+            RxTransport::Stream(_) => None,
+        }
+    }
+
+    /// The next frame that passes the inbound policy. Cancel-safe.
+    pub async fn recv(&mut self) -> Result<Received, LinkError> {
+        loop {
+            let datagrams = matches!(self.transport, RxTransport::Udp { .. });
+            while let Some(frame) = self.parser.next_frame(datagrams) {
+                let Ok(a) = self.filter.accept(&frame) else { continue };
+                if a.locked_now {
+                    self.shared.autopilot.store(u16::from(frame.system_id()), Ordering::Relaxed);
+                }
+                if let (RxTransport::Udp { track_peer: true, .. }, Some(src)) = (&self.transport, self.last_src) {
+                    self.shared.set_peer(src);
+                }
+                return Ok(Received {
+                    t_unix_us: unix_now_us(),
+                    frame,
+                    header: a.header,
+                    msg: a.msg,
+                    from_autopilot: a.from_autopilot,
+                });
+            }
+            self.read_more().await?;
+        }
+    }
+
+    async fn read_more(&mut self) -> Result<(), LinkError> {
+        let n = match &mut self.transport {
+            RxTransport::Udp { socket, .. } => match socket.recv_from(&mut self.buf).await {
+                Ok((n, src)) => {
+                    self.last_src = Some(src);
+                    self.counters.datagrams += 1;
+                    n
+                }
+                // An ICMP port-unreachable from an earlier send: the socket stays usable.
+                Err(e) if matches!(e.kind(), std::io::ErrorKind::ConnectionRefused | std::io::ErrorKind::ConnectionReset) => 0,
+                Err(e) => return Err(e.into()),
+            },
+            RxTransport::Stream(r) => match r.read(&mut self.buf).await? {
+                0 => return Err(LinkError::Closed),
+                n => n,
+            },
+        };
+        self.counters.bytes += n as u64;
+        self.parser.push(&self.buf[..n]);
+        Ok(())
+    }
+}
+
+impl LinkTx {
+    pub fn counters(&self) -> TxCounters {
+        self.counters
+    }
+
+    /// The system id in our header: the autopilot's once known (configured or heard), else 1
+    /// (the PX4 and ArduPilot default).
+    pub fn system_id(&self) -> u8 {
+        self.shared.autopilot().or(self.configured_system).unwrap_or(1)
+    }
+
+    /// The autopilot to address commands to, once known.
+    pub fn target(&self) -> Option<Target> {
+        self.shared.autopilot().map(|system| Target { system, component: self.autopilot_component })
+    }
+
+    /// The local address (UDP transports).
+    pub fn local_addr(&self) -> Option<SocketAddr> {
+        match &self.transport {
+            TxTransport::UdpIn(s) | TxTransport::UdpOut { socket: s, .. } => s.local_addr().ok(),
+            TxTransport::Stream(_) => None,
+        }
+    }
+
+    fn encode(&mut self, msg: &MavMessage) -> RawFrame {
+        let header = MavHeader { system_id: self.system_id() as u32, component_id: OUR_COMPONENT_ID, sequence: self.seq };
+        self.seq = self.seq.wrapping_add(1);
+        let mut raw = MAVLinkV2MessageRaw::new();
+        match &self.signing {
+            Some(s) => {
+                raw.serialize_message_for_signing(header, msg);
+                s.sign_message(&mut raw);
+            }
+            None => raw.serialize_message(header, msg),
+        }
+        RawFrame::from_v2_raw(&raw)
+    }
+
+    /// Sends `msg` as one MAVLink 2 frame; returns the exact bytes sent.
+    pub async fn send(&mut self, msg: &MavMessage) -> Result<SentFrame, LinkError> {
+        let peer = match &self.transport {
+            TxTransport::UdpIn(_) => match self.shared.peer() {
+                Some(p) => Some(p),
+                None => {
+                    self.counters.no_peer += 1;
+                    return Err(LinkError::NoPeerYet);
+                }
+            },
+            _ => None,
+        };
+        let frame = self.encode(msg);
+        let result = match (&mut self.transport, peer) {
+            (TxTransport::UdpIn(s), Some(p)) => s.send_to(frame.bytes(), p).await.map(|_| ()),
+            (TxTransport::UdpOut { socket, dest }, _) => socket.send_to(frame.bytes(), *dest).await.map(|_| ()),
+            (TxTransport::Stream(w), _) => w.write_all(frame.bytes()).await,
+            (TxTransport::UdpIn(_), None) => unreachable!("checked above"),
+        };
+        if let Err(e) = result {
+            self.counters.errors += 1;
+            return Err(e.into());
+        }
+        self.counters.frames += 1;
+        self.counters.bytes += frame.bytes().len() as u64;
+        Ok(SentFrame { t_unix_us: unix_now_us(), frame })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn urls_parse_with_clear_errors() {
+        assert_eq!(LinkAddress::parse("udpin:0.0.0.0:14540"), Ok(LinkAddress::UdpIn { host: "0.0.0.0".into(), port: 14540 }));
+        assert_eq!(LinkAddress::parse("udpout:localhost:14550"), Ok(LinkAddress::UdpOut { host: "localhost".into(), port: 14550 }));
+        assert_eq!(LinkAddress::parse("tcpout:127.0.0.1:5760"), Ok(LinkAddress::TcpOut { host: "127.0.0.1".into(), port: 5760 }));
+        assert_eq!(LinkAddress::parse("udpin:[::1]:5"), Ok(LinkAddress::UdpIn { host: "::1".into(), port: 5 }));
+        assert_eq!(
+            LinkAddress::parse("serial:/dev/ttyAMA0:921600"),
+            Ok(LinkAddress::Serial { port: "/dev/ttyAMA0".into(), baud: 921_600 })
+        );
+        assert!(LinkAddress::parse("udpin:localhost:1").unwrap_err().contains("IP address"));
+        assert!(LinkAddress::parse("udp:1.2.3.4:5").unwrap_err().contains("unknown scheme"));
+        assert!(LinkAddress::parse("tcpout:1.2.3.4:99999").unwrap_err().contains("port"));
+        assert!(LinkAddress::parse("serial:/dev/tty").unwrap_err().contains("PORT:BAUD"));
+        assert!(LinkAddress::parse("serial:/dev/tty:fast").unwrap_err().contains("baud"));
+    }
+
+    #[test]
+    fn config_validation() {
+        assert!(LinkConfig::default().validate("link").is_ok());
+        let e = LinkConfig { require_signed: true, ..Default::default() }.validate("link").unwrap_err();
+        assert_eq!(e.key, "link.require_signed");
+        let e = LinkConfig { url: "nope".into(), ..Default::default() }.validate("link").unwrap_err();
+        assert_eq!(e.key, "link.url");
+    }
 }

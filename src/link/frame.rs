@@ -163,6 +163,11 @@ impl RawFrame {
     pub fn encode_v2(header: MavHeader, msg: &MavMessage) -> RawFrame {
         let mut raw = MAVLinkV2MessageRaw::new();
         raw.serialize_message(header, msg);
+        RawFrame::from_v2_raw(&raw)
+    }
+
+    /// A frame the crate serialised (and possibly signed).
+    pub fn from_v2_raw(raw: &MAVLinkV2MessageRaw) -> RawFrame {
         RawFrame::from_valid(raw.raw_bytes())
     }
 

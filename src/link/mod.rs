@@ -20,8 +20,10 @@
 
 pub use mavlink::dialects::ardupilotmega as dialect;
 
+pub mod connection;
 pub mod flavour;
 pub mod frame;
+pub mod inbound;
 pub mod messages;
+pub mod signing;
 pub mod vehicle;
-pub mod connection;
