@@ -1,0 +1,230 @@
+//! The MAVLink connection over loopback UDP and TCP: what goes out is what the builders made,
+//! bad input only moves counters, signing and the system filter hold.
+//!
+//! Every socket is on 127.0.0.1 with port 0; every await has a timeout.
+
+use std::time::Duration;
+
+use boxtrack::controller::Setpoint;
+use boxtrack::link::connection::{open, LinkConfig, LinkError, LinkRx, LinkTx, Received};
+use boxtrack::link::dialect::{
+    MavAutopilot, MavFrame, MavMessage, MavModeFlag, MavSeverity, MavState, MavType, HEARTBEAT_DATA,
+};
+use boxtrack::link::frame::RawFrame;
+use boxtrack::link::messages::{self, Target};
+use mavlink::{MAVLinkV2MessageRaw, MavHeader, SigningConfig, SigningData};
+use nalgebra::Vector3;
+use tokio::net::UdpSocket;
+use tokio::time::timeout;
+
+const T: Duration = Duration::from_secs(5);
+
+fn autopilot_heartbeat() -> MavMessage {
+    MavMessage::HEARTBEAT(HEARTBEAT_DATA {
+        custom_mode: 0,
+        mavtype: MavType::MAV_TYPE_QUADROTOR,
+        autopilot: MavAutopilot::MAV_AUTOPILOT_PX4,
+        base_mode: MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+        system_status: MavState::MAV_STATE_STANDBY,
+        mavlink_version: 3,
+    })
+}
+
+fn frame_from(sys: u8, comp: u8, seq: u8, msg: &MavMessage) -> Vec<u8> {
+    RawFrame::encode_v2(MavHeader { system_id: sys as u32, component_id: comp, sequence: seq }, msg).bytes().to_vec()
+}
+
+fn text(s: &str) -> MavMessage {
+    messages::statustext(MavSeverity::MAV_SEVERITY_INFO, s)
+}
+
+async fn recv(rx: &mut LinkRx) -> Received {
+    timeout(T, rx.recv()).await.expect("recv timed out").expect("recv failed")
+}
+
+/// A link in `udpin` mode on 127.0.0.1:0 and a fake autopilot socket.
+async fn udpin_link(cfg: LinkConfig) -> (LinkRx, LinkTx, UdpSocket, std::net::SocketAddr) {
+    let (rx, tx) = timeout(T, open(&LinkConfig { url: "udpin:127.0.0.1:0".into(), ..cfg })).await.unwrap().unwrap();
+    let addr = rx.local_addr().unwrap();
+    let ap = UdpSocket::bind("127.0.0.1:0").await.unwrap();
+    (rx, tx, ap, addr)
+}
+
+async fn recv_datagram(sock: &UdpSocket) -> Vec<u8> {
+    let mut buf = vec![0u8; 2048];
+    let (n, _) = timeout(T, sock.recv_from(&mut buf)).await.expect("no datagram").unwrap();
+    buf.truncate(n);
+    buf
+}
+
+#[tokio::test]
+async fn udpout_sends_heartbeat_and_setpoint_exactly_as_built() {
+    let ap = UdpSocket::bind("127.0.0.1:0").await.unwrap();
+    let url = format!("udpout:{}", ap.local_addr().unwrap());
+    let cfg = LinkConfig { url, autopilot_system_id: Some(42), ..Default::default() };
+    let (_rx, mut tx) = timeout(T, open(&cfg)).await.unwrap().unwrap();
+
+    let sent_hb = timeout(T, tx.send(&messages::heartbeat())).await.unwrap().unwrap();
+    let sp = Setpoint { v_ned_mps: Vector3::new(1.0, -0.5, 0.2), yaw_rate_radps: 0.1 };
+    let msg = messages::velocity_setpoint(tx.target().unwrap(), 10, &sp).unwrap();
+    let sent_sp = timeout(T, tx.send(&msg)).await.unwrap().unwrap();
+
+    let got_hb = recv_datagram(&ap).await;
+    let got_sp = recv_datagram(&ap).await;
+    assert_eq!(got_hb, sent_hb.frame.bytes(), "send returns the exact bytes on the wire");
+    assert_eq!(got_sp, sent_sp.frame.bytes());
+
+    let hb = RawFrame::from_bytes(&got_hb).unwrap();
+    assert_eq!((hb.system_id(), hb.component_id(), hb.sequence()), (42, 191, 0));
+    let MavMessage::HEARTBEAT(h) = hb.decode().unwrap() else { panic!("not a heartbeat") };
+    assert_eq!(h.mavtype, MavType::MAV_TYPE_ONBOARD_CONTROLLER);
+    assert_eq!(h.base_mode.bits(), 0);
+
+    let spf = RawFrame::from_bytes(&got_sp).unwrap();
+    assert_eq!(spf.sequence(), 1, "our own sequence counter");
+    let MavMessage::SET_POSITION_TARGET_LOCAL_NED(d) = spf.decode().unwrap() else { panic!() };
+    assert_eq!(d.type_mask.bits(), 1479);
+    assert_eq!(d.coordinate_frame, MavFrame::MAV_FRAME_LOCAL_NED);
+    assert_eq!((d.target_system, d.target_component), (42, 1));
+    assert_eq!((d.vx, d.vy, d.vz, d.yaw_rate), (1.0, -0.5, 0.2, 0.1));
+    assert_eq!(tx.counters().frames, 2);
+}
+
+#[tokio::test]
+async fn udpin_learns_the_autopilot_and_replies_to_it() {
+    let (mut rx, mut tx, ap, addr) = udpin_link(LinkConfig::default()).await;
+    assert!(matches!(tx.send(&messages::heartbeat()).await, Err(LinkError::NoPeerYet)));
+    assert!(tx.target().is_none());
+
+    ap.send_to(&frame_from(3, 1, 0, &autopilot_heartbeat()), addr).await.unwrap();
+    let r = recv(&mut rx).await;
+    assert!(matches!(r.msg, MavMessage::HEARTBEAT(_)) && r.from_autopilot);
+    assert_eq!(rx.autopilot_system_id(), Some(3));
+    assert_eq!(tx.target(), Some(Target { system: 3, component: 1 }));
+
+    let sent = timeout(T, tx.send(&messages::heartbeat())).await.unwrap().unwrap();
+    let got = recv_datagram(&ap).await;
+    assert_eq!(got, sent.frame.bytes());
+    assert_eq!(RawFrame::from_bytes(&got).unwrap().system_id(), 3, "our header uses the vehicle's system id");
+}
+
+#[tokio::test]
+async fn garbage_and_crc_errors_only_move_counters() {
+    let (mut rx, _tx, ap, addr) = udpin_link(LinkConfig { autopilot_system_id: Some(1), ..Default::default() }).await;
+    let garbage = [0x00u8, 0x13, 0x37, 0x42, 0x99];
+    let mut corrupt = frame_from(1, 1, 0, &text("corrupt me"));
+    let last = corrupt.len() - 3;
+    corrupt[last] ^= 0xFF;
+    let good = frame_from(1, 1, 1, &text("good"));
+    ap.send_to(&garbage, addr).await.unwrap();
+    ap.send_to(&corrupt, addr).await.unwrap();
+    // A truncated frame, then a good one in the same datagram: only the truncation is lost.
+    let mut mixed = good[..good.len() - 4].to_vec();
+    mixed.extend_from_slice(&frame_from(1, 1, 2, &text("after")));
+    ap.send_to(&mixed, addr).await.unwrap();
+    ap.send_to(&good, addr).await.unwrap();
+
+    let first = recv(&mut rx).await;
+    let MavMessage::STATUSTEXT(s) = &first.msg else { panic!("{:?}", first.msg) };
+    assert_eq!(s.text.to_str().unwrap(), "after");
+    let second = recv(&mut rx).await;
+    assert_eq!(second.frame.bytes(), &good[..]);
+
+    let c = rx.counters();
+    assert_eq!(c.datagrams, 4);
+    // At least the corrupted frame and the truncated one (whose CRC is cut off); more if a
+    // 0xFD inside them (STATUSTEXT's id is 253 = 0xFD) was tried as a candidate too.
+    assert!(c.parser.crc_errors >= 2, "{c:?}");
+    assert!(c.parser.garbage_bytes >= (garbage.len() + corrupt.len()) as u64, "{c:?}");
+    assert_eq!(c.parser.frames, 2);
+    assert_eq!(c.inbound.accepted, 2);
+}
+
+#[tokio::test]
+async fn frames_from_another_system_are_dropped() {
+    let (mut rx, _tx, ap, addr) = udpin_link(LinkConfig::default()).await;
+    ap.send_to(&frame_from(9, 1, 0, &text("before any autopilot")), addr).await.unwrap();
+    ap.send_to(&frame_from(1, 1, 0, &autopilot_heartbeat()), addr).await.unwrap();
+    ap.send_to(&frame_from(2, 1, 0, &autopilot_heartbeat()), addr).await.unwrap();
+    ap.send_to(&frame_from(1, 100, 0, &text("camera")), addr).await.unwrap();
+    assert!(matches!(recv(&mut rx).await.msg, MavMessage::HEARTBEAT(_)));
+    let cam = recv(&mut rx).await;
+    assert_eq!((cam.header.system_id, cam.header.component_id, cam.from_autopilot), (1, 100, false));
+    let c = rx.counters().inbound;
+    assert_eq!((c.before_autopilot, c.other_system, c.accepted), (1, 1, 2));
+}
+
+fn key_file(key: &[u8; 32]) -> std::path::PathBuf {
+    let dir = std::env::temp_dir().join(format!("boxtrack-link-test-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("signing.key");
+    let hex: String = key.iter().map(|b| format!("{b:02x}")).collect();
+    std::fs::write(&path, hex + "\n").unwrap();
+    path
+}
+
+fn signed_frame(signer: &SigningData, sys: u8, seq: u8, msg: &MavMessage) -> Vec<u8> {
+    let mut raw = MAVLinkV2MessageRaw::new();
+    raw.serialize_message_for_signing(MavHeader { system_id: sys as u32, component_id: 1, sequence: seq }, msg);
+    signer.sign_message(&mut raw);
+    raw.raw_bytes().to_vec()
+}
+
+#[tokio::test]
+async fn signing_required_accepts_signed_rejects_unsigned_and_signs_outgoing() {
+    let key = [0x5Au8; 32];
+    let cfg = LinkConfig { signing_key_file: Some(key_file(&key)), require_signed: true, ..Default::default() };
+    let (mut rx, mut tx, ap, addr) = udpin_link(cfg).await;
+    let signer = SigningData::from_config(SigningConfig::new(key, 1, true, false));
+    let wrong = SigningData::from_config(SigningConfig::new([0x11; 32], 1, true, false));
+
+    ap.send_to(&frame_from(1, 1, 0, &autopilot_heartbeat()), addr).await.unwrap();
+    ap.send_to(&signed_frame(&wrong, 1, 1, &autopilot_heartbeat()), addr).await.unwrap();
+    ap.send_to(&signed_frame(&signer, 1, 2, &autopilot_heartbeat()), addr).await.unwrap();
+    let r = recv(&mut rx).await;
+    assert!(r.frame.is_signed());
+    assert_eq!(r.header.sequence, 2);
+    let c = rx.counters().inbound;
+    assert_eq!((c.unsigned_rejected, c.bad_signature, c.accepted), (1, 1, 1));
+
+    // Outgoing frames are signed with our key: a receiver with the key verifies them.
+    let sent = timeout(T, tx.send(&messages::heartbeat())).await.unwrap().unwrap();
+    let got = recv_datagram(&ap).await;
+    assert_eq!(got, sent.frame.bytes());
+    let frame = RawFrame::from_bytes(&got).unwrap();
+    assert!(frame.is_signed());
+    let verifier = SigningData::from_config(SigningConfig::new(key, 0, false, false));
+    assert!(verifier.verify_signature(&frame.to_v2_raw().unwrap()));
+}
+
+#[tokio::test]
+async fn tcpout_reassembles_a_byte_stream() {
+    use tokio::io::AsyncWriteExt;
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let url = format!("tcpout:{}", listener.local_addr().unwrap());
+    let cfg = LinkConfig { url, ..Default::default() };
+    let (link, accepted) = tokio::join!(open(&cfg), listener.accept());
+    let (mut rx, mut tx) = link.unwrap();
+    let (mut server, _) = accepted.unwrap();
+
+    let mut stream = vec![0xAAu8, 0xBB];
+    stream.extend(frame_from(1, 1, 0, &autopilot_heartbeat()));
+    stream.extend(frame_from(1, 1, 1, &text("split across writes")));
+    for chunk in stream.chunks(7) {
+        server.write_all(chunk).await.unwrap();
+        server.flush().await.unwrap();
+    }
+    assert!(matches!(recv(&mut rx).await.msg, MavMessage::HEARTBEAT(_)));
+    let MavMessage::STATUSTEXT(s) = recv(&mut rx).await.msg else { panic!() };
+    assert_eq!(s.text.to_str().unwrap(), "split across writes");
+    assert_eq!(rx.counters().parser.garbage_bytes, 2);
+
+    let sent = timeout(T, tx.send(&messages::heartbeat())).await.unwrap().unwrap();
+    let mut buf = vec![0u8; sent.frame.bytes().len()];
+    use tokio::io::AsyncReadExt;
+    timeout(T, server.read_exact(&mut buf)).await.unwrap().unwrap();
+    assert_eq!(buf, sent.frame.bytes());
+
+    drop(server);
+    assert!(matches!(timeout(T, rx.recv()).await.unwrap(), Err(LinkError::Closed)));
+}
