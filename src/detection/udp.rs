@@ -96,23 +96,31 @@ impl UdpSource {
         let task = tokio::spawn(async move {
             let mut channel_full = 0;
             loop {
-                let outcome = match self.recv_one().await {
-                    Ok(Some(frame)) => tx.try_send(frame),
-                    Ok(None) => Ok(()),
-                    Err(e) => {
-                        tracing::error!("detection socket failed: {e}");
-                        self.socket_errors += 1;
-                        tokio::time::sleep(std::time::Duration::from_millis(100)).await;
-                        Ok(())
-                    }
-                };
-                match outcome {
-                    Err(mpsc::error::TrySendError::Full(_)) => channel_full += 1,
-                    Err(mpsc::error::TrySendError::Closed(_)) => return,
-                    Ok(()) => {}
+                let received = self.recv_one().await;
+                if let Err(e) = &received {
+                    tracing::error!("detection socket failed: {e}");
+                    self.socket_errors += 1;
                 }
-                let mut c = shared.lock().unwrap_or_else(|e| e.into_inner());
-                *c = SourceCounters { validation: self.validator.counters(), channel_full, socket_errors: self.socket_errors };
+                // Publish the counters before the frame, so a consumer that has a frame
+                // sees counters covering every datagram up to it.
+                let publish = |full: u64, v: &Validator, errors: u64| {
+                    *shared.lock().unwrap_or_else(|e| e.into_inner()) =
+                        SourceCounters { validation: v.counters(), channel_full: full, socket_errors: errors };
+                };
+                publish(channel_full, &self.validator, self.socket_errors);
+                match received {
+                    Ok(Some(frame)) => match tx.try_send(frame) {
+                        Ok(()) => {}
+                        Err(mpsc::error::TrySendError::Full(_)) => {
+                            channel_full += 1;
+                            publish(channel_full, &self.validator, self.socket_errors);
+                        }
+                        Err(mpsc::error::TrySendError::Closed(_)) => return,
+                    },
+                    Ok(None) => {}
+                    // Back off so a persistent socket error does not spin.
+                    Err(_) => tokio::time::sleep(std::time::Duration::from_millis(100)).await,
+                }
             }
         });
         (rx, SourceHandle { counters, task })
