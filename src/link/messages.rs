@@ -16,6 +16,8 @@
 //! - `command_long(target, MavCmd, [f32; 7])`, `set_mode(target, Autopilot, ModeRequest)`,
 //!   `set_message_interval(target, msg_id, interval_us)`, `arm_disarm(target, arm)`
 //! - `statustext(MavSeverity, &str)` (truncated to 50 bytes at a character boundary)
+//! - `timesync_request(t_unix_us)`: TIMESYNC with `tc1 = 0`, `ts1` = our UNIX time in ns, so
+//!   the reply carries our send time back (`vehicle::VehicleTracker` uses it, no state kept)
 //!
 //! Ignored setpoint fields are 0, not NaN: PX4 replaces ignored axes by NaN itself and
 //! ArduPilot never reads an ignored group (notes/mavlink.md §2, §3), and zeros keep the
@@ -24,7 +26,7 @@
 use mavlink::dialects::ardupilotmega::{
     AttitudeTargetTypemask, MavAutopilot, MavCmd, MavFrame, MavMessage, MavModeFlag, MavSeverity,
     MavState, MavType, PositionTargetTypemask, COMMAND_LONG_DATA, HEARTBEAT_DATA,
-    SET_ATTITUDE_TARGET_DATA, SET_POSITION_TARGET_LOCAL_NED_DATA, STATUSTEXT_DATA,
+    SET_ATTITUDE_TARGET_DATA, SET_POSITION_TARGET_LOCAL_NED_DATA, STATUSTEXT_DATA, TIMESYNC_DATA,
 };
 use nalgebra::Vector3;
 
@@ -185,6 +187,13 @@ pub fn statustext(severity: MavSeverity, text: &str) -> MavMessage {
         end -= 1;
     }
     MavMessage::STATUSTEXT(STATUSTEXT_DATA { severity, text: text[..end].into() })
+}
+
+/// A TIMESYNC request: `tc1 = 0`, `ts1` = our UNIX time (ns). PX4 and ArduPilot answer with
+/// `tc1` = their boot time (ns) and our `ts1` echoed (notes/mavlink.md §5). Without the
+/// MAVLink 2 extension fields the request is not targeted; autopilots answer it anyway.
+pub fn timesync_request(t_unix_us: u64) -> MavMessage {
+    MavMessage::TIMESYNC(TIMESYNC_DATA { tc1: 0, ts1: (t_unix_us as i64).saturating_mul(1000) })
 }
 
 #[cfg(test)]

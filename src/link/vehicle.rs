@@ -22,7 +22,8 @@
 //! # Public API
 //! - `VehicleConfig { history_s, max_extrapolation_s }`, `VehicleTracker::new(cfg)`,
 //!   `with_autopilot_override(Option<Autopilot>)`
-//! - `handle(t_rx_unix_s, &MavMessage) -> bool` (true if the message was used)
+//! - `handle(t_rx_unix_s, &MavMessage) -> bool` (true if the message was used): HEARTBEAT,
+//!   ATTITUDE, ATTITUDE_QUATERNION, LOCAL_POSITION_NED, TIMESYNC replies
 //! - `timesync_sample(t_send_unix_s, t_recv_unix_s, tc1_ns)`: a TIMESYNC reply to our request
 //! - `heartbeat() -> Option<&HeartbeatInfo>`, `heartbeat_age_s(now)`, `mode() -> Option<Mode>`,
 //!   `is_commandable()`, `armed()`
@@ -340,6 +341,7 @@ impl VehicleTracker {
             MavMessage::ATTITUDE(a) => self.attitude_euler(t_rx_unix_s, a),
             MavMessage::ATTITUDE_QUATERNION(a) => self.attitude_quaternion(t_rx_unix_s, a),
             MavMessage::LOCAL_POSITION_NED(p) => self.local_position(t_rx_unix_s, p),
+            MavMessage::TIMESYNC(ts) => self.timesync_reply(t_rx_unix_s, ts.tc1, ts.ts1),
             _ => false,
         }
     }
@@ -391,6 +393,17 @@ impl VehicleTracker {
         self.position.insert(t, s, self.cfg.history_s);
         self.counters.position_samples += 1;
         true
+    }
+
+    /// A TIMESYNC reply to `messages::timesync_request` (which puts our UNIX ns in `ts1`).
+    /// Requests from the autopilot (`tc1 = 0`) and replies to someone else's request (a
+    /// `ts1` that is not a recent UNIX time of ours) are ignored.
+    fn timesync_reply(&mut self, t_rx: f64, tc1_ns: i64, ts1_ns: i64) -> bool {
+        let t_send = ts1_ns as f64 * 1e-9;
+        if tc1_ns == 0 || !(0.0..10.0).contains(&(t_rx - t_send)) {
+            return false;
+        }
+        self.clock.timesync_sample(t_send, t_rx, tc1_ns)
     }
 
     /// A TIMESYNC reply to a request we sent at `t_send_unix_s` (our `ts1`), received at
@@ -642,6 +655,20 @@ mod tests {
         assert!(c.timesync_sample(T0 + 20.0, T0 + 20.004, 20_002_000_000));
         assert!((c.offset_s().unwrap() - T0).abs() < 1e-6);
         assert!(!c.timesync_sample(T0 + 30.0, T0 + 30.5, 30_000_000_000), "slow round trip");
+    }
+
+    #[test]
+    fn timesync_replies_to_our_requests_set_the_clock() {
+        use crate::link::messages::timesync_request;
+        let mut v = VehicleTracker::new(VehicleConfig::default());
+        let MavMessage::TIMESYNC(req) = timesync_request(1_765_584_000_000_000) else { panic!() };
+        assert_eq!((req.tc1, req.ts1), (0, 1_765_584_000_000_000_000));
+        // The autopilot's own request is not a reply.
+        assert!(!v.handle(T0, &MavMessage::TIMESYNC(mavlink::dialects::ardupilotmega::TIMESYNC_DATA { tc1: 0, ts1: 5 })));
+        // Reply 2 ms later; autopilot boot clock at 100 s when it answered.
+        let reply = mavlink::dialects::ardupilotmega::TIMESYNC_DATA { tc1: 100_000_000_000, ts1: req.ts1 };
+        assert!(v.handle(T0 + 0.002, &MavMessage::TIMESYNC(reply)));
+        assert!((v.clock().offset_s().unwrap() - (T0 + 0.001 - 100.0)).abs() < 1e-6);
     }
 
     #[test]
