@@ -329,7 +329,7 @@ mod tests {
         let full = std::fs::read(&p).unwrap();
         for cut in 1..full.len() {
             let mut r = TlogReader::new(&full[..cut]);
-            let n = r.by_ref().map(|x| x.unwrap()).count();
+            let n = r.by_ref().collect::<Result<Vec<_>, _>>().unwrap().len();
             let first_len = 8 + 21; // heartbeat v2 frame: 12 + 9 payload
             let want = usize::from(cut >= first_len);
             assert_eq!(n, want, "cut at {cut}");

@@ -62,7 +62,7 @@ async fn udpout_sends_heartbeat_and_setpoint_exactly_as_built() {
     let ap = UdpSocket::bind("127.0.0.1:0").await.unwrap();
     let url = format!("udpout:{}", ap.local_addr().unwrap());
     let cfg = LinkConfig { url, autopilot_system_id: Some(42), ..Default::default() };
-    let (_rx, mut tx) = timeout(T, open(&cfg)).await.unwrap().unwrap();
+    let (mut rx, mut tx) = timeout(T, open(&cfg)).await.unwrap().unwrap();
 
     let sent_hb = timeout(T, tx.send(&messages::heartbeat())).await.unwrap().unwrap();
     let sp = Setpoint { v_ned_mps: Vector3::new(1.0, -0.5, 0.2), yaw_rate_radps: 0.1 };
@@ -88,6 +88,23 @@ async fn udpout_sends_heartbeat_and_setpoint_exactly_as_built() {
     assert_eq!((d.target_system, d.target_component), (42, 1));
     assert_eq!((d.vx, d.vy, d.vz, d.yaw_rate), (1.0, -0.5, 0.2, 0.1));
     assert_eq!(tx.counters().frames, 2);
+
+    // The autopilot answers to the port we sent from.
+    ap.send_to(&frame_from(42, 1, 0, &autopilot_heartbeat()), tx.local_addr().unwrap()).await.unwrap();
+    assert!(matches!(recv(&mut rx).await.msg, MavMessage::HEARTBEAT(_)));
+}
+
+#[tokio::test]
+async fn recv_verdict_reports_rejected_frames_too() {
+    use boxtrack::link::inbound::Rejection;
+    let (mut rx, _tx, ap, addr) = udpin_link(LinkConfig { autopilot_system_id: Some(1), ..Default::default() }).await;
+    ap.send_to(&frame_from(2, 1, 0, &autopilot_heartbeat()), addr).await.unwrap();
+    ap.send_to(&frame_from(1, 1, 0, &autopilot_heartbeat()), addr).await.unwrap();
+    let v = timeout(T, rx.recv_verdict()).await.unwrap().unwrap();
+    assert_eq!(v.outcome.unwrap_err(), Rejection::OtherSystem(2));
+    assert_eq!(v.frame.system_id(), 2);
+    let v = timeout(T, rx.recv_verdict()).await.unwrap().unwrap();
+    assert!(v.outcome.unwrap().from_autopilot);
 }
 
 #[tokio::test]

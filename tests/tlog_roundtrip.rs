@@ -151,7 +151,7 @@ fn a_truncated_tail_is_tolerated_at_every_cut() {
     for cut in (0..bytes.len()).step_by(7) {
         let complete = ends.iter().filter(|&&e| e <= cut).count();
         let mut r = TlogReader::new(&bytes[..cut]);
-        let n = r.by_ref().map(|x| x.unwrap()).count();
+        let n = r.by_ref().collect::<Result<Vec<_>, _>>().unwrap().len();
         assert_eq!(n, complete, "cut at {cut}");
         assert_eq!(r.truncated_tail(), !ends.contains(&cut) && cut > 0, "cut at {cut}");
     }

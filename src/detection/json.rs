@@ -386,7 +386,7 @@ mod tests {
         let mut v = validator();
         let b = r#"{"x0": 100.123456789, "y0": 120.0, "x1": 420.0, "y1": 230.0}"#;
         let f = v.datagram(&dgram(NOW - 0.0123456789, b), NOW).unwrap();
-        assert_eq!(f.boxes[0].bbox.x0, 100.123456789f32 as f64);
+        assert_eq!(f.boxes[0].bbox.x0, 100.123_456_789_f64 as f32 as f64);
         // A whole number of microseconds (serde_json's float parsing may be 1 ulp off, so
         // compare within a microsecond), which a record's u64 µs reproduces bit for bit.
         let us = (f.t_capture_unix_s * 1e6).round();

@@ -27,7 +27,9 @@
 //! - `LinkRx::recv(&mut self) -> Result<Received, LinkError>`: the next accepted frame,
 //!   decoded, with its exact bytes and receipt time. **Cancel-safe** (its only await is the
 //!   transport read; use it in `tokio::select!`). `counters() -> RxCounters`,
-//!   `autopilot_system_id()`.
+//!   `autopilot_system_id()`. `recv_verdict()`: every CRC-valid frame with the policy's
+//!   verdict (`Verdict { t_unix_us, frame, outcome: Result<Accepted, Rejection> }`), to
+//!   record rejected frames too.
 //! - `LinkTx::send(&mut self, &MavMessage) -> Result<SentFrame, LinkError>`: the exact bytes
 //!   sent and the send time (for the tlog). `system_id()`, `target() -> Option<Target>`
 //!   (the autopilot, once known), `counters() -> TxCounters`.
@@ -45,7 +47,7 @@ use tokio::io::{AsyncRead, AsyncReadExt, AsyncWrite, AsyncWriteExt};
 use tokio::net::{TcpStream, UdpSocket};
 
 use super::frame::{FrameParser, ParserStats, RawFrame};
-use super::inbound::{InboundCounters, InboundFilter, InboundPolicy};
+use super::inbound::{Accepted, InboundCounters, InboundFilter, InboundPolicy, Rejection};
 use super::messages::{Target, AUTOPILOT_COMPONENT_ID, OUR_COMPONENT_ID};
 use super::signing::{load_key, SigningKeyError};
 use crate::config::{ConfigError, Validate};
@@ -192,6 +194,15 @@ pub struct Received {
     pub msg: MavMessage,
     /// From the autopilot component (not a camera or another component of its system).
     pub from_autopilot: bool,
+}
+
+/// A CRC-valid frame and what the inbound policy made of it.
+#[derive(Debug, Clone)]
+pub struct Verdict {
+    /// Receipt time, UNIX µs.
+    pub t_unix_us: u64,
+    pub frame: RawFrame,
+    pub outcome: Result<Accepted, Rejection>,
 }
 
 /// A frame we sent.
@@ -388,22 +399,28 @@ impl LinkRx {
     /// The next frame that passes the inbound policy. Cancel-safe.
     pub async fn recv(&mut self) -> Result<Received, LinkError> {
         loop {
+            if let Verdict { t_unix_us, frame, outcome: Ok(a) } = self.recv_verdict().await? {
+                return Ok(Received { t_unix_us, frame, header: a.header, msg: a.msg, from_autopilot: a.from_autopilot });
+            }
+        }
+    }
+
+    /// The next CRC-valid frame with the policy's verdict on it, accepted or not (to record
+    /// every frame received, rejected ones included). Cancel-safe.
+    pub async fn recv_verdict(&mut self) -> Result<Verdict, LinkError> {
+        loop {
             let datagrams = matches!(self.transport, RxTransport::Udp { .. });
-            while let Some(frame) = self.parser.next_frame(datagrams) {
-                let Ok(a) = self.filter.accept(&frame) else { continue };
-                if a.locked_now {
-                    self.shared.autopilot.store(u16::from(frame.system_id()), Ordering::Relaxed);
+            if let Some(frame) = self.parser.next_frame(datagrams) {
+                let outcome = self.filter.accept(&frame);
+                if let Ok(a) = &outcome {
+                    if a.locked_now {
+                        self.shared.autopilot.store(u16::from(frame.system_id()), Ordering::Relaxed);
+                    }
+                    if let (RxTransport::Udp { track_peer: true, .. }, Some(src)) = (&self.transport, self.last_src) {
+                        self.shared.set_peer(src);
+                    }
                 }
-                if let (RxTransport::Udp { track_peer: true, .. }, Some(src)) = (&self.transport, self.last_src) {
-                    self.shared.set_peer(src);
-                }
-                return Ok(Received {
-                    t_unix_us: unix_now_us(),
-                    frame,
-                    header: a.header,
-                    msg: a.msg,
-                    from_autopilot: a.from_autopilot,
-                });
+                return Ok(Verdict { t_unix_us: unix_now_us(), frame, outcome });
             }
             self.read_more().await?;
         }

@@ -19,8 +19,13 @@
 //! - `bad_flags`: v2 candidates with incompatibility flags other than SIGNED (0x01) — the
 //!   non-standard 32-bit system id flag is refused too;
 //! - `truncated`: candidates cut off by the end of a datagram.
+//!
 //! Counts are of candidates: a corrupt frame whose payload happens to contain another marker
 //! can count twice. Frames are counted in `frames`.
+//!
+//! On a byte stream (TCP, serial) a stray marker whose length byte claims more bytes than
+//! have arrived holds the frames behind it until that many bytes are in (at most ~280: a few
+//! ms of 50 Hz telemetry); then its CRC fails and they come out. Datagrams never wait.
 //!
 //! # Public API
 //! - `FrameParser::new()`, `push(&[u8])`, `next_frame(at_end: bool) -> Option<RawFrame>`
@@ -421,6 +426,41 @@ mod tests {
         p.push(&f);
         assert!(drain(&mut p, true).is_empty());
         assert_eq!(p.stats().bad_flags, 1);
+    }
+
+    #[test]
+    fn valid_frames_survive_random_garbage() {
+        // Deterministic pseudo-random garbage (with markers in it) between valid frames.
+        let mut state = 0x2545_F491_4F6C_DD1Du64;
+        let mut next = || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            state
+        };
+        let mut input = Vec::new();
+        let mut sent = Vec::new();
+        for k in 0..200u32 {
+            for _ in 0..(next() % 40) {
+                let b = next() as u8;
+                input.push(if next() % 8 == 0 { STX_V2 } else { b });
+            }
+            let f = hb_frame(k as u8);
+            input.extend_from_slice(f.bytes());
+            sent.push(f);
+        }
+        let mut p = FrameParser::new();
+        let mut got = Vec::new();
+        for c in input.chunks(61) {
+            p.push(c);
+            got.extend(drain(&mut p, false));
+        }
+        got.extend(drain(&mut p, true));
+        assert_eq!(got, sent);
+        let s = p.stats();
+        assert_eq!(s.frames, 200);
+        let frame_bytes: usize = sent.iter().map(|f| f.bytes().len()).sum();
+        assert_eq!(s.garbage_bytes as usize, input.len() - frame_bytes, "every other byte is counted as garbage");
     }
 
     #[test]

@@ -160,7 +160,7 @@ impl BootClock {
     /// Returns whether the sample was used.
     pub fn timesync_sample(&mut self, t_send_s: f64, t_recv_s: f64, tc1_ns: i64) -> bool {
         let rtt = t_recv_s - t_send_s;
-        if !(rtt >= 0.0 && rtt < Self::MAX_TIMESYNC_RTT_S) || tc1_ns <= 0 {
+        if !(0.0..Self::MAX_TIMESYNC_RTT_S).contains(&rtt) || tc1_ns <= 0 {
             return false;
         }
         if self.timesync_rtt_s.is_some_and(|best| rtt > 2.0 * best) {

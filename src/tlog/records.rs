@@ -10,6 +10,7 @@
 //! - `DEBUG_VECT "DET_TIME"`: `time_usec` = capture time (UNIX µs, exact), `x` = boxes in the
 //!   frame after validation, `y` = time source (0 capture, 1 receipt), `z` = index of the
 //!   selected box (−1: no target in this frame).
+//!
 //! If a box was selected, then:
 //! - `CAMERA_TRACKING_IMAGE_STATUS`: the selected box normalised to 0..1 (`rec_*`), its centre
 //!   in `point_x/y`, `radius` NaN, status ACTIVE, mode RECTANGLE, target data IN_STATUS.
