@@ -182,7 +182,8 @@ impl Validator {
         let mut boxes = Vec::with_capacity(list.len());
         for item in list {
             match self.candidate(item) {
-                Ok(c) => boxes.push(c),
+                Ok(c) if self.wanted_class(&c) => boxes.push(c),
+                Ok(_) => self.counters.boxes_other_class += 1,
                 Err(r) => self.drop_box(r, now_unix_s),
             }
         }
@@ -198,6 +199,11 @@ impl Validator {
             self.counters.frames_receipt_time += 1;
         }
         Frame { t_capture_unix_s: t_capture, t_receipt_unix_s: now_s, time_source: source, boxes }
+    }
+
+    fn wanted_class(&self, c: &Candidate) -> bool {
+        let classes = &self.cfg.classes;
+        classes.is_empty() || c.class.as_ref().is_some_and(|k| classes.iter().any(|w| w == k))
     }
 
     fn check_size(&self, obj: &Map<String, Value>) -> Result<(), DropReason> {
@@ -370,6 +376,18 @@ mod tests {
         assert_eq!(c.boxes_dropped(DropReason::WrongType), 5);
         assert_eq!(c.boxes_clipped, 1);
         assert_eq!(c.boxes_ok, 2);
+    }
+
+    #[test]
+    fn boxes_of_other_classes_are_removed_and_counted() {
+        let cfg = DetectionConfig { classes: vec!["car".into()], ..Default::default() };
+        let mut v = Validator::new(cfg, &Intrinsics::default());
+        let boxes = [GOOD, r#"{"x0": 1, "y0": 1, "x1": 9, "y1": 9, "class": "person"}"#, r#"{"x0": 1, "y0": 1, "x1": 9, "y1": 9}"#].join(",");
+        let f = v.datagram(&dgram(NOW, &boxes), NOW).unwrap();
+        assert_eq!(f.boxes.len(), 1);
+        assert_eq!(f.boxes[0].class.as_deref(), Some("car"));
+        assert_eq!(v.counters().boxes_other_class, 2);
+        assert_eq!(v.counters().total_boxes_dropped(), 0, "not a validity problem");
     }
 
     #[test]

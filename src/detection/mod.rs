@@ -25,6 +25,7 @@
 //!   as `1e999` are understood as non-finite values and counted as such, per box.
 //! - A box partly outside the image is clipped to it (counted in `boxes_clipped`); a box with
 //!   nothing inside is dropped (`OutOfImage`).
+//! - With `classes` configured, boxes of other classes are removed (`boxes_other_class`).
 //!
 //! # Public API
 //! - `Frame { t_capture_unix_s, t_receipt_unix_s, time_source, boxes: Vec<Candidate> }`,
@@ -158,6 +159,8 @@ pub struct DetectionCounters {
     pub frames_dropped: [u64; DropReason::COUNT],
     pub boxes_ok: u64,
     pub boxes_clipped: u64,
+    /// Valid boxes removed because their class is not one of `classes`.
+    pub boxes_other_class: u64,
     pub boxes_dropped: [u64; DropReason::COUNT],
 }
 
@@ -188,7 +191,9 @@ pub struct DetectionConfig {
     pub max_age_s: f64,
     /// Tolerance for capture times ahead of our clock (s). Default 0.05.
     pub max_future_s: f64,
-    /// Classes to consider as the target; empty = any class. Default empty.
+    /// Classes that can be the target; boxes of other classes (or without a class, when the
+    /// list is not empty) are removed from frames and counted in `boxes_other_class`. Empty =
+    /// any class. Default empty. (`select::SelectorConfig::classes` applies the same rule.)
     pub classes: Vec<String>,
     /// At most one warning per reason per this many seconds. Default 5.
     pub warn_interval_s: f64,
