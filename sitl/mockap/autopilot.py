@@ -217,11 +217,16 @@ class Autopilot:
             self.cmdlog.write(t, self.unix(), link.index if link is not None else -1, msg,
                               self.mode.name, result)
 
+    def _event(self, t: float, kind: str, fields: dict) -> None:
+        if self.cmdlog is not None:
+            self.cmdlog.event(t, self.unix(), (self.sysid, 1), kind, fields, self.mode.name)
+
     # ------------------------------------------------------------------ modes
     def set_mode(self, m: Mode, t: float, source: str) -> None:
         if m.name == self.mode.name:
             return
         self._log(f"mode {self.mode.name} -> {m.name} ({source}) at {t:.2f}")
+        self._event(t, "MODE_CHANGE", {"from": self.mode.name, "to": m.name, "source": source})
         self.mode = m
         self._enter_mode(m, t)
 
@@ -260,6 +265,7 @@ class Autopilot:
         if self.state.landed:
             self.home = self.state.pos  # PX4 and ArduPilot set home on arming
         self._log(f"armed at {t:.2f}")
+        self._event(t, "ARMED", {"armed": True, "reason": "command"})
 
     def _disarm(self, t: float, why: str) -> None:
         if not self.armed:
@@ -267,6 +273,7 @@ class Autopilot:
         self.armed = False
         self.armed_at = None
         self._log(f"disarmed ({why}) at {t:.2f}")
+        self._event(t, "ARMED", {"armed": False, "reason": why})
 
     # ------------------------------------------------------------------ physics + logic
     def physics_step(self, t: float, dt: float) -> None:
@@ -300,6 +307,7 @@ class Autopilot:
                 and t - self.sp.t > self.params.f("GUID_TIMEOUT")):
             self.ap_timed_out = True
             self._log(f"GUIDED timeout at {t:.2f}: stopping")
+            self._event(t, "GUIDED_TIMEOUT", {"last_update_t": self.sp.t})
         # Takeoff complete.
         if b == TAKEOFF and self.armed and not s.landed and abs(s.z - self.takeoff_target[2]) < 0.1:
             self.set_mode(self.fl.mode(self.fl.hold_mode), t, "takeoff complete")
@@ -748,9 +756,9 @@ class Autopilot:
         self._msg_cache.clear()
         if self._pending_text:
             for sev, text in self._pending_text:
-                msg = M.MAVLink_statustext_message(sev, text.encode("ascii", "replace")[:50], 0, 0)
-                for link in self.links:
-                    link.send(msg, t)
+                for msg in self._statustext_chunks(sev, text):
+                    for link in self.links:
+                        link.send(msg, t)
             self._pending_text.clear()
         hb_paused = self.faults.hb_paused(t)
         for link in self.links:
@@ -771,6 +779,17 @@ class Autopilot:
                     self._msg_cache[mid] = msg
                 if msg is not None:
                     link.send(msg, t)
+
+    def _statustext_chunks(self, sev: int, text: str):
+        """STATUSTEXT, split into 50-byte chunks with a common id when longer (MAVLink 2)."""
+        raw = text.encode("ascii", "replace")
+        if len(raw) <= 50:
+            return [M.MAVLink_statustext_message(sev, raw, 0, 0)]
+        self._text_id = getattr(self, "_text_id", 0) % 65535 + 1
+        parts = [raw[i:i + 50] for i in range(0, len(raw), 50)]
+        if len(parts[-1]) == 50:
+            parts.append(b"")
+        return [M.MAVLink_statustext_message(sev, p, self._text_id, i) for i, p in enumerate(parts)]
 
     def _build_on_request(self, mid: int, t: float):
         if mid == M.MAVLINK_MSG_ID_AUTOPILOT_VERSION:

@@ -377,7 +377,8 @@ def _step_attitude(s: VehicleState, cmd: AttitudeCmd, L: Limits, dt: float) -> N
     fx, fy, fz = body_to_ned(s.roll, s.pitch, s.yaw, (0.0, 0.0, -T))
     ax = fx - L.drag * s.vx
     ay = fy - L.drag * s.vy
-    az = fz + G - (L.drag * s.vz if cmd.climb_rate_thrust else 0.0)
+    # The climb-rate controller already accounts for everything vertical; raw thrust meets drag.
+    az = fz + G - (0.0 if cmd.climb_rate_thrust else L.drag * s.vz)
 
     if s.landed:
         if az < -0.05:

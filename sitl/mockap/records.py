@@ -9,6 +9,9 @@ Owns the formats:
   message: ``{"t_boot_s", "t_unix_s", "link", "src": [sys, comp], "type", "fields",
   "mode" (mode when received), "result"}`` where result is e.g. "ACCEPTED",
   "UNSUPPORTED", "applied", "not applied (mode HOLD)", "rejected: ...", "ignored: ...".
+  Events of the mock itself are logged the same way with ``"src": [sysid, 1]``, e.g.
+  ``"type": "MODE_CHANGE"`` with fields ``from``, ``to``, ``source`` (command, pilot,
+  failsafe, takeoff complete, ...) and ``"type": "ARMED"`` with ``armed``, ``reason``.
   NaN and infinities become null so every line is strict JSON. Lines are flushed at once,
   so a test can read the file while the mock runs.
 """
@@ -36,7 +39,7 @@ def _clean(v):
 
 class TruthWriter:
     def __init__(self, path: str):
-        self.f = open(path, "w", buffering=1 << 16)
+        self.f = open(path, "w", buffering=1)  # line buffered: readable while running
         self.f.write(TRUTH_HEADER + "\n")
 
     def write(self, t_unix, t_boot, s, mode: str, armed: bool) -> None:
@@ -59,6 +62,12 @@ class CommandLog:
         rec = {"t_boot_s": round(t_boot, 6), "t_unix_s": round(t_unix, 6), "link": link,
                "src": [msg.get_srcSystem(), msg.get_srcComponent()], "type": msg.get_type(),
                "fields": fields, "mode": mode, "result": result}
+        self.f.write(json.dumps(rec, allow_nan=False) + "\n")
+
+    def event(self, t_boot, t_unix, src, kind: str, fields: dict, mode: str) -> None:
+        rec = {"t_boot_s": round(t_boot, 6), "t_unix_s": round(t_unix, 6), "link": -1,
+               "src": list(src), "type": kind, "fields": _clean(fields), "mode": mode,
+               "result": "event"}
         self.f.write(json.dumps(rec, allow_nan=False) + "\n")
 
     def close(self) -> None:

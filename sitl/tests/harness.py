@@ -135,6 +135,13 @@ class MockHandle:
                     pass  # a line being written
         return out
 
+    def events(self, kind: str) -> List[dict]:
+        """The mock's own events from the command log: MODE_CHANGE, ARMED, GUIDED_TIMEOUT."""
+        return [r for r in self.commands() if r["type"] == kind]
+
+    def setpoints(self, kind: str = "SET_POSITION_TARGET_LOCAL_NED") -> List[dict]:
+        return [r for r in self.commands() if r["type"] == kind]
+
     def truth_rows(self) -> List[dict]:
         import csv
         with open(self.truth) as f:
@@ -212,7 +219,8 @@ class Companion:
         self.mav = self.conn.mav
         self._periodic: List[list] = []  # [period, next_due, fn]
         self.latest: Dict[str, object] = {}
-        self.statustexts: List[str] = []
+        self.statustexts: List[str] = []  # complete texts (chunks reassembled)
+        self._chunks: Dict[int, Dict[int, str]] = {}
         if heartbeat:
             self.every(1.0, self.send_heartbeat)
         self.send_heartbeat()
@@ -287,8 +295,20 @@ class Companion:
             t = m.get_type()
             self.latest[t] = m
             if t == "STATUSTEXT":
-                self.statustexts.append(m.text)
+                self._statustext(m)
         return m
+
+    def _statustext(self, m) -> None:
+        text = m.text if isinstance(m.text, str) else m.text.decode("ascii", "replace")
+        text = text.rstrip("\x00")
+        if getattr(m, "id", 0) == 0:
+            self.statustexts.append(text)
+            return
+        parts = self._chunks.setdefault(m.id, {})
+        parts[m.chunk_seq] = text
+        if len(text) < 50:  # last chunk
+            self.statustexts.append("".join(parts[i] for i in sorted(parts)))
+            del self._chunks[m.id]
 
     def wait_for(self, predicate: Callable = lambda m: True, timeout: float = 5.0,
                  types: Optional[List[str]] = None, raise_on_timeout: bool = True):
@@ -310,6 +330,17 @@ class Companion:
                 continue
             if predicate(m):
                 return m
+
+    def wait_statustext(self, substring: str, timeout: float = 3.0) -> str:
+        """A STATUSTEXT containing substring (case-insensitive), already received or next."""
+        sub = substring.lower()
+
+        def found():
+            return next((t for t in self.statustexts if sub in t.lower()), None)
+
+        if found() is None:
+            self.wait_for(lambda m: found() is not None, timeout, types=["STATUSTEXT"])
+        return found()
 
     def run_for(self, seconds: float) -> None:
         """Keep the periodic senders going for `seconds` while consuming telemetry."""
