@@ -86,6 +86,7 @@ class MockHandle:
         self.truth = truth
         self.log_commands = log_commands
         self.stderr_path = stderr_path
+        self.own_stderr = False  # a temp file of ours, removed at stop()
 
     @property
     def mavsdk_url(self) -> str:
@@ -114,6 +115,12 @@ class MockHandle:
                     pass
         if self in _live:
             _live.remove(self)
+        if self.own_stderr:
+            try:
+                os.unlink(self.stderr_path)
+            except OSError:
+                pass
+            self.own_stderr = False
         return p.returncode
 
     def stderr_text(self) -> str:
@@ -192,12 +199,14 @@ def start_mock(*args: str, autopilot: str = "px4", hb_rate: float = 5.0,
                             start_new_session=True)
     err.close()
     h = MockHandle(proc, argv, companion_port, mavsdk_port, truth_path, log_path, stderr_path)
+    h.own_stderr = workdir is None
     _live.append(h)
     try:
         wait_for_line(proc, "READY", timeout)
     except RuntimeError as e:
+        text = h.stderr_text()
         h.stop()
-        raise RuntimeError(f"{e}\n{h.stderr_text()}") from None
+        raise RuntimeError(f"{e}\n{text}") from None
     return h
 
 

@@ -186,3 +186,38 @@ def test_takeoff_nan_altitude_uses_mis_takeoff_alt_and_lands(mock, companion):
     c.heartbeat(lambda m: not (m.base_mode & 128), timeout=6)
     e = c.wait_for(types=["EXTENDED_SYS_STATE"])
     assert e.landed_state == mavlink.MAV_LANDED_STATE_ON_GROUND
+
+
+def test_reposition_then_rtl_returns_home_and_lands(mock, companion):
+    h = mock("--start-airborne", "3", "--param", "RTL_RETURN_ALT=4", "--param", "MPC_LAND_SPEED=2",
+             "--param", "COM_DISARM_LAND=0.5", "--param", "MPC_Z_VEL_MAX_DN=2", log_commands=True)
+    c = companion(h.companion_port)
+    g = c.wait_for(types=["GLOBAL_POSITION_INT"])
+    lat = g.lat + int(round(math.degrees(4.0 / 6378137.0) * 1e7))  # 4 m north
+    c.mav.command_int_send(1, 1, mavlink.MAV_FRAME_GLOBAL, mavlink.MAV_CMD_DO_REPOSITION, 0, 0,
+                           -1, 1, 0, float("nan"), lat, g.lon, g.alt / 1000.0)
+    assert c.wait_for(types=["COMMAND_ACK"]).result == 0
+    c.wait_for(lambda m: abs(m.x - 4.0) < 0.1 and abs(m.vx) < 0.05, types=["LOCAL_POSITION_NED"],
+               timeout=10)
+    assert c.command(mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH) == 0
+    c.wait_for(lambda m: m.z < -3.8, types=["LOCAL_POSITION_NED"], timeout=5)  # climbs to 4 m
+    c.heartbeat(lambda m: not (m.base_mode & 128), timeout=15)
+    p = c.wait_for(types=["LOCAL_POSITION_NED"])
+    assert abs(p.x) < 0.6 and p.z == 0.0
+    # RTL is not armable on PX4
+    assert c.arm() == mavlink.MAV_RESULT_DENIED
+
+
+def test_mode_change_by_set_mode_message_and_command_int(mock, companion):
+    h = mock("--start-airborne", "3")
+    c = companion(h.companion_port)
+    c.heartbeat(lambda m: m.custom_mode == PX4_HOLD)
+    c.mav.set_mode_send(1, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, PX4_POSCTL)
+    ack = c.wait_for(lambda m: m.command == mavlink.MAV_CMD_DO_SET_MODE, types=["COMMAND_ACK"])
+    assert ack.result == 0
+    c.heartbeat(lambda m: m.custom_mode == PX4_POSCTL)
+    c.mav.command_int_send(1, 1, 0, mavlink.MAV_CMD_DO_SET_MODE, 0, 0, 1, 4, 3, 0, 0, 0, 0)
+    assert c.wait_for(types=["COMMAND_ACK"]).result == 0
+    c.heartbeat(lambda m: m.custom_mode == PX4_HOLD)
+    # Missions are not modelled: AUTO.MISSION is denied.
+    assert c.set_mode_px4(4, 4) == mavlink.MAV_RESULT_DENIED
