@@ -111,6 +111,7 @@ class Autopilot:
             if not self.params.set(k, v):
                 raise ValueError(f"unknown parameter {k} for {cfg.autopilot}")
         self.sysid = cfg.sysid
+        self.params.set("MAV_SYS_ID" if cfg.autopilot == "px4" else "SYSID_THISMAV", cfg.sysid)
         self.origin = cfg.home or HOMES[cfg.autopilot]  # local NED origin (lat, lon, alt)
 
         n, e, d = cfg.start_pos
