@@ -21,8 +21,9 @@ def test_guided_velocity_then_stops_after_guid_timeout(mock, companion):
     stream = c.every(0.1, lambda: c.velocity_setpoint(2.0, 0, 0))
     c.wait_for(lambda m: m.vx > 1.95, types=["LOCAL_POSITION_NED"], timeout=3)
     c.cancel(stream)
-    last = max(r["t_boot_s"] for r in h.setpoints())
     # Still flying the last velocity well inside GUID_TIMEOUT (3 s) ...
+    c.run_for(0.3)  # let the last setpoints in flight be received and logged
+    last = max(r["t_boot_s"] for r in h.setpoints())
     p = c.wait_for(lambda m: m.time_boot_ms / 1000 > last + 2.5, types=["LOCAL_POSITION_NED"], timeout=4)
     assert p.vx > 1.9
     # ... then it stops, and stays in GUIDED.
@@ -97,7 +98,7 @@ def test_setpoints_for_another_system_ignored(mock, companion):
 def test_body_rate_climb_rate_thrust(mock, companion):
     h, c = guided_airborne(mock, companion)
     thrust = {"v": 0.5}
-    c.every(0.05, lambda: c.attitude_target(rates=(0, 0, 0), thrust=thrust["v"], type_mask=128))
+    rates = c.every(0.05, lambda: c.attitude_target(rates=(0, 0, 0), thrust=thrust["v"], type_mask=128))
     p0 = c.wait_for(types=["LOCAL_POSITION_NED"])
     c.run_for(0.5)
     p1 = c.wait_for(types=["LOCAL_POSITION_NED"])
@@ -106,7 +107,7 @@ def test_body_rate_climb_rate_thrust(mock, companion):
     p = c.wait_for(lambda m: m.vz < -1.9, types=["LOCAL_POSITION_NED"], timeout=3)
     assert p.z < p1.z
     # Mixed rate ignore bits stop the vehicle (ArduPilot: all three or none).
-    c._periodic = c._periodic[:1]
+    c.cancel(rates)
     c.attitude_target(rates=(0, 0, 0), thrust=0.9, type_mask=128 | 4)
     c.wait_for(lambda m: abs(m.vz) < 0.05, types=["LOCAL_POSITION_NED"], timeout=3)
 

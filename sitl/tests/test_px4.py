@@ -75,14 +75,14 @@ def test_unsupported_frame_rejected(mock, companion):
     h = mock("--start-airborne", "5", log_commands=True)
     c = companion(h.companion_port)
     c.heartbeat(lambda m: m.base_mode & 128)
-    c.every(0.05, lambda: c.velocity_setpoint(1.0, 0, 0, frame=mavlink.MAV_FRAME_BODY_FRD))
+    frd = c.every(0.05, lambda: c.velocity_setpoint(1.0, 0, 0, frame=mavlink.MAV_FRAME_BODY_FRD))
     c.wait_statustext("coordinate frame 12 unsupported")
     # Rejected setpoints are no offboard signal.
     assert c.set_mode_px4(6) == mavlink.MAV_RESULT_TEMPORARILY_REJECTED
     recs = [r for r in h.commands() if r["type"] == "SET_POSITION_TARGET_LOCAL_NED"]
     assert recs and all(r["result"].startswith("rejected") for r in recs)
     # A yaw-rate-only mask is "invalid" too.
-    c._periodic = c._periodic[:1]
+    c.cancel(frd)
     c.every(0.05, lambda: c.velocity_setpoint(0, 0, 0, 0.5, type_mask=0x05FF))
     c.wait_statustext("invalid")
     assert c.set_mode_px4(6) == mavlink.MAV_RESULT_TEMPORARILY_REJECTED
@@ -92,14 +92,14 @@ def test_setpoints_for_another_system_ignored(mock, companion):
     h = mock("--start-airborne", "5", log_commands=True)
     c = companion(h.companion_port)
     c.heartbeat(lambda m: m.base_mode & 128)
-    c.every(0.05, lambda: c.velocity_setpoint(1.0, 0, 0, target_system=2))
+    other = c.every(0.05, lambda: c.velocity_setpoint(1.0, 0, 0, target_system=2))
     c.wait_for(types=["HEARTBEAT"])
     c.wait_for(types=["HEARTBEAT"])
     assert c.set_mode_px4(6) == mavlink.MAV_RESULT_TEMPORARILY_REJECTED
     recs = [r for r in h.commands() if r["type"] == "SET_POSITION_TARGET_LOCAL_NED"]
     assert recs and all(r["result"].startswith("ignored") for r in recs)
     # target_system 0 (broadcast) is accepted.
-    c._periodic = c._periodic[:1]
+    c.cancel(other)
     c.every(0.05, lambda: c.velocity_setpoint(1.0, 0, 0, target_system=0, target_component=0))
     c.wait_for(types=["HEARTBEAT"])
     assert c.set_mode_px4(6) == mavlink.MAV_RESULT_ACCEPTED
@@ -127,7 +127,7 @@ def test_attitude_tilts_when_accelerating(mock, companion):
     h = mock("--start-airborne", "5")
     c = companion(h.companion_port)
     c.heartbeat(lambda m: m.base_mode & 128)
-    start_offboard(c, vn=0.0)
+    c.cancel(start_offboard(c, vn=0.0))
     c.every(0.05, lambda: c.velocity_setpoint(4.0, 0, 0))
     # Accelerating north with yaw 0: nose down by roughly atan(3/9.8) ~ 17 deg.
     a = c.wait_for(lambda m: m.pitch < -math.radians(10), types=["ATTITUDE"], timeout=2)
