@@ -162,12 +162,14 @@ class MockHandle:
 
 
 def start_mock(*args: str, autopilot: str = "px4", hb_rate: float = 5.0,
-               companion: bool = True, mavsdk: bool = False, workdir: Optional[Path] = None,
-               truth: bool = False, log_commands: bool = False, timeout: float = 15.0) -> MockHandle:
+               companion: bool = True, mavsdk: bool = False, extra_links: int = 0,
+               workdir: Optional[Path] = None, truth: bool = False, log_commands: bool = False,
+               timeout: float = 15.0) -> MockHandle:
     """Start the mock with a udpin link for a companion and/or a udpout link for MAVSDK.
 
-    Extra CLI arguments go in `args`. Record files go into `workdir` (required for
-    truth/log_commands). Returns once READY was printed.
+    `extra_links` more udpin links (e.g. boxtrack plus a pymavlink observer) get their
+    ports in `handle.extra_ports`. Extra CLI arguments go in `args`. Record files go into
+    `workdir` (required for truth/log_commands). Returns once READY was printed.
     """
     argv = [PYTHON, str(MOCK), "--autopilot", autopilot, "--hb-rate", str(hb_rate)]
     companion_port = mavsdk_port = None
@@ -177,6 +179,9 @@ def start_mock(*args: str, autopilot: str = "px4", hb_rate: float = 5.0,
     if mavsdk:
         mavsdk_port = free_udp_port()
         argv += ["--link", f"udpout:127.0.0.1:{mavsdk_port}"]
+    extra_ports = [free_udp_port() for _ in range(extra_links)]
+    for port in extra_ports:
+        argv += ["--link", f"udpin:127.0.0.1:{port}"]
     truth_path = log_path = None
     workdir = Path(workdir) if workdir else None
     if truth or log_commands:
@@ -200,6 +205,7 @@ def start_mock(*args: str, autopilot: str = "px4", hb_rate: float = 5.0,
     err.close()
     h = MockHandle(proc, argv, companion_port, mavsdk_port, truth_path, log_path, stderr_path)
     h.own_stderr = workdir is None
+    h.extra_ports = extra_ports
     _live.append(h)
     try:
         wait_for_line(proc, "READY", timeout)

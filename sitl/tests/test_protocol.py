@@ -89,10 +89,9 @@ def test_ardupilot_params_c_cast(mock, companion):
 
 
 def test_set_message_interval_per_link(mock, tmp_path):
-    port2 = free_udp_port()
-    h = mock("--link", f"udpin:127.0.0.1:{port2}")
+    h = mock(extra_links=1)
     c1 = Companion(h.companion_port)
-    c2 = Companion(port2)
+    c2 = Companion(h.extra_ports[0])
     try:
         c1.wait_for(types=["ATTITUDE"])
         c2.wait_for(types=["ATTITUDE"])
