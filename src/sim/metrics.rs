@@ -1,0 +1,268 @@
+//! What a simulated run measured: the per-tick record and the summary metrics.
+//!
+//! Owns: the definitions of every reported figure (below) and the χ² bounds used to judge
+//! consistency. Must never: change what it measures depending on the estimator's opinion of
+//! itself (everything is against the ground truth, except NIS, which is by definition the
+//! filter's own innovation statistic).
+//!
+//! # Definitions
+//! Only camera frames at or after `[metrics] settle_s` count ("counted frames").
+//! - `pos_err_pct_mean`, `pos_err_pct_p95`: over counted frames with an estimate,
+//!   `100 · |r̂ − r| / |r_c − r|`, with `r` the true centre of the target box, `r̂` the
+//!   estimator's target centre (`Estimate::r_q_ned_m`), `r_c` the camera's optical centre:
+//!   the position error as a percentage of the camera-to-target range. Mean and 95th
+//!   percentile (nearest rank).
+//! - `vel_rmse`: `sqrt(mean |v̂_NE − v_NE|²)` over the same frames (m/s, horizontal).
+//! - `in_fov_pct`: percentage of counted frames in which the detector *could* see the target:
+//!   every corner in front of the camera, at least `min_visible_fraction` of the true box
+//!   inside the image and the clipped box at least `min_size_px` — i.e. every outcome except
+//!   `behind` and `out_of_view` (occlusions and random dropouts do not count against it: they
+//!   are the world's doing, not the tracker's). `full_view_pct`: the true box entirely inside.
+//! - `dist_err_rms`: RMS over counted frames of `d − d_des`, `d` the true horizontal distance
+//!   from the camera to the target's centre, `d_des` the distance the controller is told to
+//!   hold to the estimator's reference point (`d_exp_m`) plus that point's offset from the
+//!   centre (half the width for the flat model, whose point is the near side's centre; 0 for
+//!   the box model).
+//! - `anees`: the time average over counted frames of the NEES of the world-frame block of
+//!   the state, target centre position and velocity (n = 6), `ε = x̃ᵀ P⁻¹ x̃` with `P` the
+//!   corresponding 6×6 block of the filter's covariance. One run's time average has no exact
+//!   χ² band (its errors are autocorrelated); over M seeds the per-frame average of ε is
+//!   χ²(6M)/M, whose 95% band `anees_band(M)` gives. `nees_out_pct`: percentage of frames
+//!   whose ε lies outside the per-step two-sided 95% band of χ²(6) ([1.237, 14.449]).
+//! - `nis_out_pct`: percentage of box updates whose NIS (the estimator's normalised
+//!   innovation squared over its box rows, m as reported) lies outside the two-sided 95% band
+//!   of χ²(m); 5% is what a consistent filter gives. `nis_mean` is their average (expect m).
+//! - `steps`: control ticks simulated; `frames`: counted frames; `wall_s`: wall-clock time.
+
+use nalgebra::{SMatrix, SVector, Vector3};
+use serde::Serialize;
+
+use crate::camera::BoxPx;
+use crate::controller::Setpoint;
+use crate::estimator::{idx, Estimate};
+use crate::geometry::VehicleState;
+use crate::sim::world::Outcome;
+
+/// One control tick of a run.
+#[derive(Debug, Clone, Copy)]
+pub struct Sample {
+    pub t_s: f64,
+    /// Whether a camera frame was captured at this tick (else: prediction-only tick).
+    pub is_frame: bool,
+    /// The detector's outcome, on frames.
+    pub outcome: Option<Outcome>,
+    pub true_box: Option<BoxPx>,
+    /// Whether the true box lies entirely inside the image.
+    pub full_view: bool,
+    pub bbox: Option<BoxPx>,
+    pub truth_centre_ned_m: Vector3<f64>,
+    pub truth_v_ned_mps: Vector3<f64>,
+    pub vehicle: VehicleState,
+    pub r_c_ned_m: Vector3<f64>,
+    /// Estimated target centre and velocity (NED), if the filter has an estimate.
+    pub est_r_ned_m: Option<Vector3<f64>>,
+    pub est_v_ned_mps: Option<Vector3<f64>>,
+    /// NEES of the world block (n = 6), when there is an estimate.
+    pub nees: Option<f64>,
+    /// NIS and its dimension, on ticks with a box update.
+    pub nis: Option<(f64, usize)>,
+    pub setpoint: Setpoint,
+    /// Viewing angle ψ (rad) as the controller saw it.
+    pub psi_rad: Option<f64>,
+    /// The desired horizontal distance to the target's centre (m) (see `dist_err_rms`).
+    pub d_des_m: f64,
+    /// Process-noise diagonal in use (velocity axes), for the record.
+    pub q_vel: Option<f64>,
+}
+
+impl Sample {
+    /// Horizontal distance from the camera to the true centre (m).
+    pub fn true_distance_m(&self) -> f64 {
+        (self.truth_centre_ned_m - self.r_c_ned_m).xy().norm()
+    }
+    /// Position error as a percentage of range.
+    pub fn pos_err_pct(&self) -> Option<f64> {
+        let range = (self.truth_centre_ned_m - self.r_c_ned_m).norm();
+        self.est_r_ned_m.map(|r| 100.0 * (r - self.truth_centre_ned_m).norm() / range.max(1e-9))
+    }
+    /// Horizontal velocity error (m/s).
+    pub fn vel_err_mps(&self) -> Option<f64> {
+        self.est_v_ned_mps.map(|v| (v - self.truth_v_ned_mps).xy().norm())
+    }
+    /// Whether the detector could see the target on this frame (see `in_fov_pct`).
+    pub fn in_fov(&self) -> bool {
+        matches!(self.outcome, Some(Outcome::Detected | Outcome::Occluded | Outcome::Dropout))
+    }
+}
+
+/// NEES of the world-frame block (target centre, velocity; n = 6) of an estimate against
+/// the truth. `None` if the block is not invertible.
+pub fn nees_world(est: &Estimate, truth_centre_ned_m: &Vector3<f64>, truth_v_ned_mps: &Vector3<f64>) -> Option<f64> {
+    let mut err = SVector::<f64, 6>::zeros();
+    err.fixed_rows_mut::<3>(0).copy_from(&(est.r_q_ned_m - truth_centre_ned_m));
+    err.fixed_rows_mut::<3>(3).copy_from(&(est.v_q_ned_mps - truth_v_ned_mps));
+    let P: SMatrix<f64, 6, 6> = est.P.fixed_view::<6, 6>(idx::POS, idx::POS).into_owned();
+    let chol = P.cholesky()?;
+    let e = err.dot(&chol.solve(&err));
+    e.is_finite().then_some(e)
+}
+
+/// Two-sided 95% band of χ²(dof): exact quantiles (scipy) up to 9 dof, Wilson–Hilferty above
+/// (relative error < 0.5% from 10 dof).
+pub fn chi2_band_95(dof: usize) -> (f64, f64) {
+    const TABLE: [(f64, f64); 9] = [
+        (0.000982, 5.0239),
+        (0.0506, 7.3778),
+        (0.2158, 9.3484),
+        (0.4844, 11.1433),
+        (0.8312, 12.8325),
+        (1.2373, 14.4494),
+        (1.6899, 16.0128),
+        (2.1797, 17.5345),
+        (2.7004, 19.0228),
+    ];
+    if (1..=9).contains(&dof) {
+        return TABLE[dof - 1];
+    }
+    let k = dof.max(1) as f64;
+    let wh = |z: f64| k * (1.0 - 2.0 / (9.0 * k) + z * (2.0 / (9.0 * k)).sqrt()).powi(3);
+    const Z_975: f64 = 1.959_964;
+    (wh(-Z_975), wh(Z_975))
+}
+
+/// The 95% band of an ANEES (n = 6) averaged over `runs` independent runs: χ²(6M)/M.
+pub fn anees_band(runs: usize) -> (f64, f64) {
+    let m = runs.max(1);
+    let (lo, hi) = chi2_band_95(6 * m);
+    (lo / m as f64, hi / m as f64)
+}
+
+/// The summary of one run (the `--json` object).
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+pub struct Metrics {
+    pub scenario: String,
+    pub seed: u64,
+    pub pos_err_pct_mean: f64,
+    pub pos_err_pct_p95: f64,
+    pub vel_rmse: f64,
+    pub in_fov_pct: f64,
+    pub full_view_pct: f64,
+    pub dist_err_rms: f64,
+    pub anees: f64,
+    pub nees_out_pct: f64,
+    pub nis_mean: f64,
+    pub nis_out_pct: f64,
+    /// Percentage of counted frames with a box reported by the detector.
+    pub detected_pct: f64,
+    /// Percentage of counted frames with no estimate at all (the filter had dropped it).
+    pub no_estimate_pct: f64,
+    /// Occlusions that ended before the run did, and how many were followed by a detection
+    /// before the next one began (or the run ended).
+    pub occlusions: usize,
+    pub reacquired: usize,
+    /// Longest time from the end of an occlusion to the next detection (s).
+    pub max_reacquire_s: f64,
+    /// Largest vehicle tilt (deg).
+    pub max_tilt_deg: f64,
+    /// Estimator resets and reinitialisations reported by its counters.
+    pub estimator_resets: u64,
+    pub steps: usize,
+    pub frames: usize,
+    pub wall_s: f64,
+}
+
+fn mean(xs: impl Iterator<Item = f64>) -> f64 {
+    let (s, n) = xs.fold((0.0, 0usize), |(s, n), x| (s + x, n + 1));
+    if n == 0 {
+        f64::NAN
+    } else {
+        s / n as f64
+    }
+}
+
+fn pct(count: usize, of: usize) -> f64 {
+    if of == 0 {
+        f64::NAN
+    } else {
+        100.0 * count as f64 / of as f64
+    }
+}
+
+/// Nearest-rank percentile (`p` in 0..=100) of unsorted values.
+pub fn percentile(mut xs: Vec<f64>, p: f64) -> f64 {
+    if xs.is_empty() {
+        return f64::NAN;
+    }
+    xs.sort_by(f64::total_cmp);
+    let rank = ((p / 100.0) * xs.len() as f64).ceil().max(1.0) as usize;
+    xs[rank.min(xs.len()) - 1]
+}
+
+/// Summarises a run's samples. `occlusions` are the run's `[start, end)` intervals (s).
+pub fn summarise(samples: &[Sample], settle_s: f64, occlusions: &[(f64, f64)]) -> Metrics {
+    let counted: Vec<&Sample> = samples.iter().filter(|s| s.is_frame && s.t_s >= settle_s).collect();
+    let with_est: Vec<&&Sample> = counted.iter().filter(|s| s.est_r_ned_m.is_some()).collect();
+    let pos: Vec<f64> = with_est.iter().filter_map(|s| s.pos_err_pct()).collect();
+    let nees: Vec<f64> = counted.iter().filter_map(|s| s.nees).collect();
+    let (nees_lo, nees_hi) = chi2_band_95(6);
+    let nis: Vec<(f64, usize)> = counted.iter().filter_map(|s| s.nis).collect();
+    let nis_out = nis.iter().filter(|(v, m)| {
+        let (lo, hi) = chi2_band_95(*m);
+        *v < lo || *v > hi
+    });
+    let (occ, reacq, max_re) = reacquisition(samples, occlusions);
+    let max_tilt = samples
+        .iter()
+        .map(|s| {
+            let (r, p, _) = s.vehicle.euler_rad();
+            // Tilt of the body z axis from vertical.
+            (r.cos() * p.cos()).clamp(-1.0, 1.0).acos().to_degrees()
+        })
+        .fold(0.0, f64::max);
+    Metrics {
+        pos_err_pct_mean: mean(pos.iter().copied()),
+        pos_err_pct_p95: percentile(pos.clone(), 95.0),
+        vel_rmse: mean(with_est.iter().filter_map(|s| s.vel_err_mps()).map(|e| e * e)).sqrt(),
+        in_fov_pct: pct(counted.iter().filter(|s| s.in_fov()).count(), counted.len()),
+        full_view_pct: pct(counted.iter().filter(|s| s.full_view).count(), counted.len()),
+        dist_err_rms: mean(counted.iter().map(|s| (s.true_distance_m() - s.d_des_m).powi(2))).sqrt(),
+        anees: mean(nees.iter().copied()),
+        nees_out_pct: pct(nees.iter().filter(|&&e| e < nees_lo || e > nees_hi).count(), nees.len()),
+        nis_mean: mean(nis.iter().map(|(v, _)| *v)),
+        nis_out_pct: pct(nis_out.count(), nis.len()),
+        detected_pct: pct(counted.iter().filter(|s| s.bbox.is_some()).count(), counted.len()),
+        no_estimate_pct: pct(counted.len() - with_est.len(), counted.len()),
+        occlusions: occ,
+        reacquired: reacq,
+        max_reacquire_s: max_re,
+        max_tilt_deg: max_tilt,
+        steps: samples.len(),
+        frames: counted.len(),
+        ..Metrics::default()
+    }
+}
+
+/// (occlusions that ended during the run, how many were followed by a detection before the
+/// next began or the run ended, the longest wait for it (s)).
+fn reacquisition(samples: &[Sample], occlusions: &[(f64, f64)]) -> (usize, usize, f64) {
+    let t_end = samples.last().map_or(0.0, |s| s.t_s);
+    let mut ended = 0;
+    let mut reacquired = 0;
+    let mut longest: f64 = 0.0;
+    for (i, &(_, end)) in occlusions.iter().enumerate() {
+        if end > t_end {
+            continue;
+        }
+        ended += 1;
+        let next_start = occlusions.get(i + 1).map_or(f64::INFINITY, |o| o.0);
+        let first = samples.iter().find(|s| s.t_s >= end && s.t_s < next_start && s.bbox.is_some());
+        match first {
+            Some(s) => {
+                reacquired += 1;
+                longest = longest.max(s.t_s - end);
+            }
+            None => longest = longest.max(next_start.min(t_end) - end),
+        }
+    }
+    (ended, reacquired, longest)
+}

@@ -1,0 +1,240 @@
+//! Hand-written SVG line charts, enough for the paper's figures: a few series per panel,
+//! axes with round ticks, a legend, optionally an equal-aspect (map) panel.
+//!
+//! Owns: turning series of points into SVG text. Must never: do I/O (the caller writes the
+//! string), or emit a non-finite coordinate (non-finite points break a line instead).
+
+use std::fmt::Write;
+
+/// One line on a panel.
+#[derive(Debug, Clone)]
+pub struct Series {
+    pub name: String,
+    /// CSS colour.
+    pub colour: &'static str,
+    pub dashed: bool,
+    pub points: Vec<(f64, f64)>,
+}
+
+impl Series {
+    pub fn new(name: &str, colour: &'static str, dashed: bool, points: Vec<(f64, f64)>) -> Self {
+        Self { name: name.to_owned(), colour, dashed, points }
+    }
+}
+
+/// One panel: axes, labels and its series.
+#[derive(Debug, Clone, Default)]
+pub struct Panel {
+    pub title: String,
+    pub x_label: String,
+    pub y_label: String,
+    /// Same scale on both axes (trajectories in the plane).
+    pub equal_aspect: bool,
+    pub series: Vec<Series>,
+}
+
+/// Lines longer than this are thinned (every k-th point) to keep the files small.
+const MAX_POINTS: usize = 4000;
+
+const PANEL_W: f64 = 720.0;
+const PANEL_H: f64 = 360.0;
+const MARGIN_L: f64 = 70.0;
+const MARGIN_R: f64 = 20.0;
+const MARGIN_T: f64 = 34.0;
+const MARGIN_B: f64 = 46.0;
+
+/// Panels stacked vertically in one SVG document.
+pub fn render(panels: &[Panel]) -> String {
+    let height = PANEL_H * panels.len() as f64;
+    let mut s = String::new();
+    let _ = writeln!(
+        s,
+        r#"<svg xmlns="http://www.w3.org/2000/svg" width="{PANEL_W}" height="{height}" viewBox="0 0 {PANEL_W} {height}" font-family="sans-serif" font-size="12">"#
+    );
+    let _ = writeln!(s, r#"<rect width="100%" height="100%" fill="white"/>"#);
+    for (i, p) in panels.iter().enumerate() {
+        render_panel(&mut s, p, i as f64 * PANEL_H);
+    }
+    s.push_str("</svg>\n");
+    s
+}
+
+/// A 1-2-5 tick step giving about `target` intervals over `span`.
+pub fn nice_step(span: f64, target: f64) -> f64 {
+    let raw = (span / target).max(1e-12);
+    let mag = 10f64.powf(raw.log10().floor());
+    let f = raw / mag;
+    let nice = if f < 1.5 {
+        1.0
+    } else if f < 3.5 {
+        2.0
+    } else if f < 7.5 {
+        5.0
+    } else {
+        10.0
+    };
+    nice * mag
+}
+
+#[derive(Debug, Clone, Copy)]
+struct Range {
+    lo: f64,
+    hi: f64,
+}
+
+impl Range {
+    fn of<'a>(values: impl Iterator<Item = &'a f64>) -> Range {
+        let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
+        for v in values.filter(|v| v.is_finite()) {
+            lo = lo.min(*v);
+            hi = hi.max(*v);
+        }
+        if !lo.is_finite() {
+            return Range { lo: 0.0, hi: 1.0 };
+        }
+        if hi - lo < 1e-9 {
+            return Range { lo: lo - 0.5, hi: hi + 0.5 };
+        }
+        let pad = 0.03 * (hi - lo);
+        Range { lo: lo - pad, hi: hi + pad }
+    }
+    fn span(&self) -> f64 {
+        self.hi - self.lo
+    }
+    fn widen_to(&self, span: f64) -> Range {
+        let mid = 0.5 * (self.lo + self.hi);
+        Range { lo: mid - 0.5 * span, hi: mid + 0.5 * span }
+    }
+}
+
+fn fmt_tick(v: f64, step: f64) -> String {
+    let decimals = (-step.log10().floor()).max(0.0) as usize;
+    let v = if v.abs() < step * 1e-6 { 0.0 } else { v };
+    format!("{v:.decimals$}")
+}
+
+fn escape(t: &str) -> String {
+    t.replace('&', "&amp;").replace('<', "&lt;").replace('>', "&gt;")
+}
+
+fn render_panel(s: &mut String, p: &Panel, y_off: f64) {
+    let (x0, y0) = (MARGIN_L, y_off + MARGIN_T);
+    let (w, h) = (PANEL_W - MARGIN_L - MARGIN_R, PANEL_H - MARGIN_T - MARGIN_B);
+    let mut xr = Range::of(p.series.iter().flat_map(|s| s.points.iter().map(|q| &q.0)));
+    let mut yr = Range::of(p.series.iter().flat_map(|s| s.points.iter().map(|q| &q.1)));
+    if p.equal_aspect {
+        // Metres per pixel the same on both axes: widen the tighter one.
+        let scale = (xr.span() / w).max(yr.span() / h);
+        xr = xr.widen_to(scale * w);
+        yr = yr.widen_to(scale * h);
+    }
+    let px = |x: f64| x0 + (x - xr.lo) / xr.span() * w;
+    let py = |y: f64| y0 + h - (y - yr.lo) / yr.span() * h;
+    let _ = writeln!(s, r##"<text x="{}" y="{}" font-size="14" font-weight="bold">{}</text>"##, x0, y_off + 20.0, escape(&p.title));
+    let _ = writeln!(s, r##"<rect x="{x0}" y="{y0}" width="{w}" height="{h}" fill="none" stroke="#444"/>"##);
+    // Grid and ticks.
+    let xs = nice_step(xr.span(), 8.0);
+    let mut t = (xr.lo / xs).ceil() * xs;
+    while t <= xr.hi {
+        let x = px(t);
+        let _ = writeln!(s, r##"<line x1="{x:.1}" y1="{y0}" x2="{x:.1}" y2="{:.1}" stroke="#e4e4e4"/>"##, y0 + h);
+        let _ = writeln!(s, r##"<text x="{x:.1}" y="{:.1}" text-anchor="middle">{}</text>"##, y0 + h + 16.0, fmt_tick(t, xs));
+        t += xs;
+    }
+    let ys = nice_step(yr.span(), 6.0);
+    let mut t = (yr.lo / ys).ceil() * ys;
+    while t <= yr.hi {
+        let y = py(t);
+        let _ = writeln!(s, r##"<line x1="{x0}" y1="{y:.1}" x2="{:.1}" y2="{y:.1}" stroke="#e4e4e4"/>"##, x0 + w);
+        let _ = writeln!(s, r##"<text x="{:.1}" y="{:.1}" text-anchor="end">{}</text>"##, x0 - 6.0, y + 4.0, fmt_tick(t, ys));
+        t += ys;
+    }
+    let _ = writeln!(s, r##"<text x="{:.1}" y="{:.1}" text-anchor="middle">{}</text>"##, x0 + w / 2.0, y0 + h + 36.0, escape(&p.x_label));
+    let (lx, ly) = (18.0, y0 + h / 2.0);
+    let _ = writeln!(s, r##"<text x="{lx}" y="{ly:.1}" text-anchor="middle" transform="rotate(-90 {lx} {ly:.1})">{}</text>"##, escape(&p.y_label));
+    // Series, clipped to the plot area.
+    let clip = format!("clip{}", (y_off as i64));
+    let _ = writeln!(s, r##"<clipPath id="{clip}"><rect x="{x0}" y="{y0}" width="{w}" height="{h}"/></clipPath>"##);
+    for series in &p.series {
+        let stride = series.points.len().div_ceil(MAX_POINTS).max(1);
+        let dash = if series.dashed { r#" stroke-dasharray="6 4""# } else { "" };
+        let mut d = String::new();
+        let mut pen_down = false;
+        for (i, &(x, y)) in series.points.iter().enumerate() {
+            let last = i + 1 == series.points.len();
+            if i % stride != 0 && !last {
+                continue;
+            }
+            if !(x.is_finite() && y.is_finite()) {
+                pen_down = false;
+                continue;
+            }
+            let _ = write!(d, "{}{:.1},{:.1} ", if pen_down { "L" } else { "M" }, px(x), py(y));
+            pen_down = true;
+        }
+        let _ = writeln!(
+            s,
+            r##"<path d="{}" fill="none" stroke="{}" stroke-width="1.4"{dash} clip-path="url(#{clip})"/>"##,
+            d.trim_end(),
+            series.colour
+        );
+    }
+    // Legend, top right.
+    for (i, series) in p.series.iter().enumerate() {
+        let ly = y0 + 14.0 + 16.0 * i as f64;
+        let lx = x0 + w - 170.0;
+        let dash = if series.dashed { r#" stroke-dasharray="6 4""# } else { "" };
+        let _ = writeln!(s, r##"<line x1="{lx}" y1="{:.1}" x2="{:.1}" y2="{:.1}" stroke="{}" stroke-width="2"{dash}/>"##, ly - 4.0, lx + 24.0, ly - 4.0, series.colour);
+        let _ = writeln!(s, r##"<text x="{:.1}" y="{ly:.1}">{}</text>"##, lx + 30.0, escape(&series.name));
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn nice_steps_are_1_2_5() {
+        assert_eq!(nice_step(10.0, 10.0), 1.0);
+        assert_eq!(nice_step(200.0, 8.0), 20.0);
+        assert_eq!(nice_step(0.3, 6.0), 0.05);
+        assert_eq!(nice_step(1000.0, 8.0), 100.0);
+    }
+
+    #[test]
+    fn renders_well_formed_svg_without_non_finite_numbers() {
+        let pts: Vec<(f64, f64)> = (0..10_000).map(|i| (i as f64 * 0.02, (i as f64 * 0.01).sin())).collect();
+        let mut gap = pts.clone();
+        gap[500].1 = f64::NAN;
+        let p = Panel {
+            title: "a < b & c".into(),
+            x_label: "t (s)".into(),
+            y_label: "y".into(),
+            equal_aspect: false,
+            series: vec![Series::new("truth", "black", false, pts), Series::new("estimate", "red", true, gap)],
+        };
+        let svg = render(&[p.clone(), Panel { equal_aspect: true, ..p }]);
+        assert!(svg.starts_with("<svg") && svg.trim_end().ends_with("</svg>"));
+        assert!(!svg.contains("NaN") && !svg.contains("inf"));
+        assert!(svg.contains("a &lt; b &amp; c"));
+        assert_eq!(svg.matches("<path").count(), 4);
+        // Thinned: far fewer coordinates than points.
+        assert!(svg.len() < 400_000, "{}", svg.len());
+    }
+
+    #[test]
+    fn equal_aspect_gives_equal_scales() {
+        // A 100 × 10 rectangle: the y range must be widened so that 1 m is the same size.
+        let p = Panel {
+            equal_aspect: true,
+            series: vec![Series::new("r", "black", false, vec![(0.0, 0.0), (100.0, 10.0)])],
+            ..Panel::default()
+        };
+        let svg = render(&[p]);
+        let d = svg.split("<path d=\"").nth(1).unwrap().split('"').next().unwrap();
+        let nums: Vec<f64> =
+            d.split(|c: char| c == 'M' || c == 'L' || c == ',' || c == ' ').filter(|t| !t.is_empty()).map(|t| t.parse().unwrap()).collect();
+        let (dx, dy) = (nums[2] - nums[0], nums[1] - nums[3]);
+        assert!((dx / 100.0 - dy / 10.0).abs() < 0.02 * dx / 100.0 + 0.1, "dx {dx} dy {dy}");
+    }
+}
