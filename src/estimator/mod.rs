@@ -5,7 +5,9 @@
 //! estimate (bad inputs are rejected with an error value, never a panic).
 //!
 //! Layout: `ukf` (generic, statically sized UKF), `target` (the paper's process and
-//! measurement models), `adaptive_q` (the windowed Q estimate), `config` (serde + validation).
+//! measurement models), `adaptive_q` (the windowed Q estimate), `config` (serde + validation),
+//! `tracker` (`TargetEstimator`: time, frames, fusion decisions, resets, counters),
+//! `synthetic` (a deterministic stream of the paper's geometry for tests and benches).
 //!
 //! # State (in the estimator frame `e`: the level virtual camera or the real camera)
 //! `x = [x1, x2, x3, xq, yq, zq, vqx, vqy, vqz]`: `x1 = X/Z, x2 = Y/Z, x3 = 1/Z` of the
@@ -23,12 +25,24 @@
 //! - `TargetEstimator::estimate(&self) -> Option<Estimate>` (None until initialised).
 //! - `TargetEstimator::counters(&self) -> &Counters`, `reset(&mut self)`.
 
+pub mod adaptive_q;
+pub mod config;
+pub mod synthetic;
+pub mod target;
+pub mod tracker;
+pub mod ukf;
+
 use nalgebra::{Rotation3, SMatrix, SVector, Vector3};
 
 use crate::geometry::Frame;
 
+pub use config::EstimatorConfig;
+pub use tracker::{Counters, EstimatorError, Fusion, Innovation, ResetReason, StepReport, TargetEstimator};
+
 /// Number of states.
 pub const N_X: usize = 9;
+/// Number of sigma points, `2 N_X + 1`.
+pub const N_SIGMA: usize = 2 * N_X + 1;
 
 /// Named state indices.
 pub mod idx {
@@ -67,6 +81,7 @@ pub struct Estimate {
     pub velocity_confident: bool,
     /// Distance from the camera to the target centre (m).
     pub range_m: f64,
-    /// Diagonal of the process noise in use this step.
+    /// Diagonal of the process noise in use this step, per `q_reference_dt_s` step (the
+    /// applied Q is this × dt / q_reference_dt_s).
     pub q_diag: StateVector,
 }

@@ -1,0 +1,328 @@
+//! The estimator's configuration: every tunable, its unit, default and meaning.
+//!
+//! Owns: `EstimatorConfig` (TOML section `[estimator]`) and its validation. Must never:
+//! read files or hold another module's defaults.
+//!
+//! Defaults are the paper's (DESIGN.md corrects its swapped matrices): R = diag(20, 20, 500,
+//! 1e-4, 1e-4, 1e-4), Q0 = diag(0.08, 0.08, 0.02, 5, 5, 5, 1, 1, 1) × 1e-2 per 50 Hz step,
+//! window N = 150, target side area A = 4.6 m × 1.5 m.
+
+use serde::{Deserialize, Serialize};
+
+use crate::config::{ConfigError, Validate};
+use crate::geometry::Frame;
+
+/// Which area channel the filter measures.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum AreaMeasurement {
+    /// The paper: `a = A fx fy x3² sgn(x3)` (px²), quadratic in `x3`.
+    #[default]
+    Area,
+    /// `sqrt(a) = sqrt(A fx fy) x3` (px), linear in `x3`. Its variance is derived from the
+    /// area variance by the delta method, `σ² = σ_a² / (4 a)`.
+    Sqrt,
+}
+
+/// Where the area entry of R comes from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum AreaNoise {
+    /// `r_diag_px[2]` as configured (px⁴), the paper's 500. That is a standard deviation of
+    /// ≈ 22 px² — far below what a detector gives on a box of thousands of px².
+    #[default]
+    Fixed,
+    /// From box-edge pixel noise for the current box: `σ_a² ≈ 2 σ_e² (w² + h²)`, with
+    /// `σ_e = edge_noise_px` (independent noise on each of the four edges).
+    EdgeNoise,
+}
+
+/// How the angular velocity of the estimator frame over a predict interval is obtained.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum RateSource {
+    /// From the relative rotation of the estimator frame between the two steps' poses
+    /// (exactly consistent with the frames the measurements are expressed in; in `level`
+    /// that is the yaw change).
+    #[default]
+    PoseDelta,
+    /// The mean of the two reported angular velocities (`ATTITUDE` rates), as the paper.
+    Reported,
+}
+
+/// The target's shape model.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum Shape {
+    /// The paper: a flat rectangle `length × height` facing the camera; the state's point is
+    /// the centre of the side the camera sees.
+    #[default]
+    Flat,
+    /// A box `length × width × height`; the state's point is the target's centre and the
+    /// measurement is the bounding box of the 8 projected corners.
+    Box,
+}
+
+/// The target's size and shape model.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TargetConfig {
+    pub shape: Shape,
+    /// Along the target's heading (m).
+    pub length_m: f64,
+    /// Across the heading (m).
+    pub width_m: f64,
+    /// Vertical (m).
+    pub height_m: f64,
+    /// Speed above which the box model's heading follows the estimated velocity (m/s),
+    /// once the velocity is confident.
+    pub heading_min_speed_mps: f64,
+}
+
+impl Default for TargetConfig {
+    fn default() -> Self {
+        Self { shape: Shape::Flat, length_m: 4.6, width_m: 1.8, height_m: 1.5, heading_min_speed_mps: 0.5 }
+    }
+}
+
+impl TargetConfig {
+    /// The side area the flat model uses, `A = length × height` (m²).
+    pub fn side_area_m2(&self) -> f64 {
+        self.length_m * self.height_m
+    }
+}
+
+impl Validate for TargetConfig {
+    fn validate(&self, key: &str) -> Result<(), ConfigError> {
+        ConfigError::positive(key, "length_m", self.length_m)?;
+        ConfigError::positive(key, "width_m", self.width_m)?;
+        ConfigError::positive(key, "height_m", self.height_m)?;
+        ConfigError::non_negative(key, "heading_min_speed_mps", self.heading_min_speed_mps)
+    }
+}
+
+/// Scaled sigma-point parameters (van der Merwe).
+///
+/// Default α = 1, β = 2, κ = 0: λ = 0, so the weights are W0m = 0, W0c = 2 and Wi = 1/(2n),
+/// all non-negative; the predicted covariance is then a non-negatively weighted sum of
+/// outer products and cannot lose positive semi-definiteness in the transform. The paper's
+/// code used α = 1e-3, which gives W0 ≈ −10⁶ and Wi ≈ 5.6·10⁴ for n = 9: P becomes a
+/// difference of numbers a million times larger than itself (six digits lost). The price
+/// of α = 1 is a spread of 3σ; `x3` is guarded inside `h` for the points that cross zero.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SigmaConfig {
+    pub alpha: f64,
+    pub beta: f64,
+    pub kappa: f64,
+}
+
+impl Default for SigmaConfig {
+    fn default() -> Self {
+        Self { alpha: 1.0, beta: 2.0, kappa: 0.0 }
+    }
+}
+
+impl Validate for SigmaConfig {
+    fn validate(&self, key: &str) -> Result<(), ConfigError> {
+        ConfigError::in_range(key, "alpha", self.alpha, 1e-4, 10.0)?;
+        ConfigError::finite(key, "beta", self.beta)?;
+        ConfigError::finite(key, "kappa", self.kappa)?;
+        let n = crate::estimator::N_X as f64;
+        let lambda = self.alpha * self.alpha * (n + self.kappa) - n;
+        if !(n + lambda > 0.0) {
+            return Err(ConfigError::new(
+                ConfigError::key(key, "kappa"),
+                format!("n + λ = α²(n + κ) must be > 0 (n = {n}), got {}", n + lambda),
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// How the window's samples are weighted.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum QWeighting {
+    /// The paper: `v_j = 1/N` over the last `window_n` accepted updates.
+    #[default]
+    Uniform,
+    /// Sage–Husa fading memory: `Q̂_k = (1 − d_k) Q̂_{k−1} + d_k D_k`,
+    /// `d_k = (1 − b)/(1 − b^{k+1})` (memory ≈ 1/(1 − b) updates).
+    Fading,
+}
+
+/// Adaptive process noise (paper eq. `Q_estimate`).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct AdaptiveQConfig {
+    pub enabled: bool,
+    /// Window length N (accepted updates). Also the warm-up: Q0 is used until N samples
+    /// have entered.
+    pub window_n: usize,
+    pub weighting: QWeighting,
+    /// Fading factor b (only with `weighting = "fading"`), in (0, 1).
+    pub fading_b: f64,
+    /// Per-axis floor of Q*, relative to Q0.
+    pub floor_rel: f64,
+    /// Per-axis ceiling of Q*, relative to Q0.
+    pub ceil_rel: f64,
+}
+
+impl Default for AdaptiveQConfig {
+    fn default() -> Self {
+        Self { enabled: true, window_n: 150, weighting: QWeighting::Uniform, fading_b: 0.98, floor_rel: 0.01, ceil_rel: 100.0 }
+    }
+}
+
+impl Validate for AdaptiveQConfig {
+    fn validate(&self, key: &str) -> Result<(), ConfigError> {
+        if self.window_n == 0 || self.window_n > 1_000_000 {
+            return Err(ConfigError::new(ConfigError::key(key, "window_n"), format!("must be in 1..=1000000, got {}", self.window_n)));
+        }
+        ConfigError::in_range(key, "fading_b", self.fading_b, 1e-6, 1.0 - 1e-9)?;
+        ConfigError::positive(key, "floor_rel", self.floor_rel)?;
+        ConfigError::positive(key, "ceil_rel", self.ceil_rel)?;
+        if self.ceil_rel < self.floor_rel {
+            return Err(ConfigError::new(
+                ConfigError::key(key, "ceil_rel"),
+                format!("must be ≥ floor_rel ({}), got {}", self.floor_rel, self.ceil_rel),
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// The estimator's configuration (`[estimator]`).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EstimatorConfig {
+    /// The frame the features live in: `level` (default) or `camera` (the paper).
+    pub frame: Frame,
+    pub area_measurement: AreaMeasurement,
+    pub r_area: AreaNoise,
+    /// Box-edge pixel noise σ_e (px) for `r_area = "edge_noise"`.
+    pub edge_noise_px: f64,
+    /// Measurement noise variances `[u (px²), v (px²), a (px⁴), r_c (m², ×3)]`.
+    pub r_diag: [f64; 6],
+    /// Initial process noise variances per `q_reference_dt_s` step, state order.
+    /// Scaled by `dt / q_reference_dt_s` for other intervals.
+    pub q0_diag: [f64; 9],
+    /// The step Q0 is specified for (s): 0.02 (50 Hz), the paper's.
+    pub q_reference_dt_s: f64,
+    pub sigma: SigmaConfig,
+    pub adaptive_q: AdaptiveQConfig,
+    pub target: TargetConfig,
+    /// NIS gate on the three box rows (χ², 3 dof); 11.345 is the 99% quantile. A box above it
+    /// is rejected and only the camera position is fused.
+    pub nis_gate_box: f64,
+    /// A step interval longer than this is not integrated: the filter resets and
+    /// reinitialises from the next box (s).
+    pub max_dt_s: f64,
+    /// With no box fused for this long, the estimate is dropped (s).
+    pub max_coast_s: f64,
+    pub rates: RateSource,
+    /// Velocity is "confident" when the larger horizontal standard deviation is below this
+    /// (m/s).
+    pub velocity_confident_std_mps: f64,
+    /// Lower guard of `x3` (1/m) inside the measurement model (1e-3: 1 km).
+    pub x3_min_per_m: f64,
+    /// Initial relative standard deviation of `x3` (the side-area model's uncertainty).
+    pub init_x3_rel_std: f64,
+    /// Initial standard deviation of each velocity component (m/s).
+    pub init_velocity_std_mps: f64,
+}
+
+impl Default for EstimatorConfig {
+    fn default() -> Self {
+        Self {
+            frame: Frame::Level,
+            area_measurement: AreaMeasurement::Area,
+            r_area: AreaNoise::Fixed,
+            edge_noise_px: 2.0,
+            r_diag: [20.0, 20.0, 500.0, 1e-4, 1e-4, 1e-4],
+            q0_diag: [0.08e-2, 0.08e-2, 0.02e-2, 5e-2, 5e-2, 5e-2, 1e-2, 1e-2, 1e-2],
+            q_reference_dt_s: 0.02,
+            sigma: SigmaConfig::default(),
+            adaptive_q: AdaptiveQConfig::default(),
+            target: TargetConfig::default(),
+            nis_gate_box: 11.345,
+            max_dt_s: 0.5,
+            max_coast_s: 10.0,
+            rates: RateSource::PoseDelta,
+            velocity_confident_std_mps: 0.5,
+            x3_min_per_m: 1e-3,
+            init_x3_rel_std: 0.3,
+            init_velocity_std_mps: 5.0,
+        }
+    }
+}
+
+impl Validate for EstimatorConfig {
+    fn validate(&self, key: &str) -> Result<(), ConfigError> {
+        ConfigError::positive(key, "edge_noise_px", self.edge_noise_px)?;
+        for (i, r) in self.r_diag.iter().enumerate() {
+            ConfigError::positive(key, &format!("r_diag[{i}]"), *r)?;
+        }
+        for (i, q) in self.q0_diag.iter().enumerate() {
+            ConfigError::positive(key, &format!("q0_diag[{i}]"), *q)?;
+        }
+        ConfigError::positive(key, "q_reference_dt_s", self.q_reference_dt_s)?;
+        self.sigma.validate(&ConfigError::key(key, "sigma"))?;
+        self.adaptive_q.validate(&ConfigError::key(key, "adaptive_q"))?;
+        self.target.validate(&ConfigError::key(key, "target"))?;
+        ConfigError::positive(key, "nis_gate_box", self.nis_gate_box)?;
+        ConfigError::positive(key, "max_dt_s", self.max_dt_s)?;
+        ConfigError::positive(key, "max_coast_s", self.max_coast_s)?;
+        ConfigError::positive(key, "velocity_confident_std_mps", self.velocity_confident_std_mps)?;
+        ConfigError::in_range(key, "x3_min_per_m", self.x3_min_per_m, 1e-9, 1.0)?;
+        ConfigError::in_range(key, "init_x3_rel_std", self.init_x3_rel_std, 1e-6, 10.0)?;
+        ConfigError::positive(key, "init_velocity_std_mps", self.init_velocity_std_mps)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::parse_toml;
+
+    #[derive(Debug, Deserialize)]
+    #[serde(deny_unknown_fields)]
+    struct File {
+        estimator: EstimatorConfig,
+    }
+    impl Validate for File {
+        fn validate(&self, _key: &str) -> Result<(), ConfigError> {
+            self.estimator.validate("estimator")
+        }
+    }
+
+    #[test]
+    fn defaults_are_valid_and_partial_sections_fill_in() {
+        EstimatorConfig::default().validate("estimator").unwrap();
+        let f = parse_toml::<File>(
+            "[estimator]\nframe = \"camera\"\n[estimator.adaptive_q]\nwindow_n = 50\n[estimator.target]\nshape = \"box\"\n",
+            "test",
+        )
+        .unwrap();
+        assert_eq!(f.estimator.frame, Frame::Camera);
+        assert_eq!(f.estimator.adaptive_q.window_n, 50);
+        assert!(f.estimator.adaptive_q.enabled);
+        assert_eq!(f.estimator.target.shape, Shape::Box);
+        assert_eq!(f.estimator.r_diag, EstimatorConfig::default().r_diag);
+    }
+
+    #[test]
+    fn bad_values_name_their_key() {
+        let e = parse_toml::<File>("[estimator.adaptive_q]\nwindow_n = 0\n", "test").unwrap_err();
+        assert_eq!(e.key, "estimator.adaptive_q.window_n", "{e}");
+        let e = parse_toml::<File>("[estimator]\nr_diag = [20, 20, -1, 1e-4, 1e-4, 1e-4]\n", "test").unwrap_err();
+        assert_eq!(e.key, "estimator.r_diag[2]", "{e}");
+        let e = parse_toml::<File>("[estimator.sigma]\nalpha = 0.1\nkappa = -9.5\n", "test").unwrap_err();
+        assert_eq!(e.key, "estimator.sigma.kappa", "{e}");
+        let e = parse_toml::<File>("[estimator]\nnis_gait_box = 3.0\n", "test").unwrap_err();
+        assert_eq!(e.key, "estimator.nis_gait_box", "{e}");
+        let e = parse_toml::<File>("[estimator.target]\nwidth_m = 0\n", "test").unwrap_err();
+        assert_eq!(e.key, "estimator.target.width_m", "{e}");
+    }
+}

@@ -1,0 +1,551 @@
+//! `TargetEstimator`: the paper's UKF driven by vehicle poses and boxes.
+//!
+//! Owns: time (the interval since the last step), the estimator frame (each box is mapped
+//! into it, the camera's motion is derived in it), the fusion decision (NIS gate, partial
+//! updates), resets, the box model's heading, and the counters. Must never: do I/O, read a
+//! clock, panic on any input, or leave a non-finite state (inputs that are not finite are
+//! rejected before anything changes; numerical failures reset the filter and say so).
+
+use nalgebra::{Matrix3, Rotation3, SMatrix, SVector, Vector3};
+use serde::Serialize;
+
+use super::adaptive_q::AdaptiveQ;
+use super::config::{AreaMeasurement, AreaNoise, EstimatorConfig, RateSource, Shape};
+use super::idx::{POS, VEL, X1, X2, X3};
+use super::target::{
+    context, initial_features, position_jacobian, BoxMeasurement, CameraMotion,
+    FullMeasurement, MeasurementContext, ShapeGeometry, TargetProcess, BOX_IDX, RC_IDX, Z_ROWS,
+};
+use super::ukf::{Belief, Prediction, Ukf, UkfError};
+use super::{Estimate, StateCovariance, StateVector, N_SIGMA, N_X};
+use crate::camera::{BoxPx, Intrinsics};
+use crate::config::{ConfigError, Validate};
+use crate::geometry::{self, camera_kinematics, CameraKinematics, CameraMount, ImageFeature, VehicleState};
+
+/// Inputs the estimator refuses (the state is left untouched).
+#[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
+pub enum EstimatorError {
+    #[error("non-finite input: {what}")]
+    NonFiniteInput { what: &'static str },
+    #[error("malformed box (needs finite corners with x1 > x0 and y1 > y0): {0:?}")]
+    MalformedBox(BoxPx),
+    #[error("time went backwards: t = {t_s} s after {last_s} s")]
+    TimeWentBackwards { t_s: f64, last_s: f64 },
+}
+
+/// Why the filter dropped its state.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub enum ResetReason {
+    /// The interval since the last step exceeded `max_dt_s`.
+    Gap { dt_s: f64 },
+    /// No box had been fused for longer than `max_coast_s`.
+    Coast { since_box_s: f64 },
+    /// A Cholesky failed even with jitter, or a model went non-finite.
+    Numerical { error: &'static str },
+}
+
+/// What a step did with its measurement.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub enum Fusion {
+    /// Not initialised and no usable box.
+    Waiting,
+    /// (Re)initialised from this step's box, after a reset if `after_reset`.
+    Initialised { after_reset: Option<ResetReason> },
+    /// Box and camera position fused; `nis` of the three box rows.
+    Fused { nis: f64 },
+    /// Box outside the NIS gate; the camera position was fused.
+    BoxRejected { nis: f64 },
+    /// No box (or one that could not be mapped): camera position fused.
+    CameraOnly,
+    /// The state was dropped and there was no box to restart from.
+    Reset { reason: ResetReason },
+}
+
+/// The predicted measurement of a step and its innovation (estimator frame).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Innovation {
+    /// Predicted `[u (px), v (px), a (px²) or sqrt(a) (px), r_c (m, NED)]`.
+    pub z_pred: SVector<f64, Z_ROWS>,
+    /// Innovation covariance of all six rows (`Pzz + R`; the box rows' R is this step's
+    /// box's, or the configured one without a box).
+    pub S: SMatrix<f64, Z_ROWS, Z_ROWS>,
+    /// `z − ẑ` of the box rows, when a box was measured.
+    pub nu_box: Option<Vector3<f64>>,
+    /// `z − ẑ` of the camera position.
+    pub nu_rc: Vector3<f64>,
+}
+
+/// The outcome of one step, as data.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StepReport {
+    pub t_s: f64,
+    /// Interval integrated this step (s; 0 at initialisation).
+    pub dt_s: f64,
+    pub fusion: Fusion,
+    pub innovation: Option<Innovation>,
+    /// Whether Q came from the adaptive estimate (rather than Q0) this step.
+    pub q_adapted: bool,
+}
+
+/// Counts of everything that happened, for the records and the tests.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
+pub struct Counters {
+    pub steps: u64,
+    pub rejected_inputs: u64,
+    pub initialisations: u64,
+    pub fused: u64,
+    pub box_rejected: u64,
+    pub camera_only: u64,
+    /// Boxes whose centre maps behind the level camera.
+    pub boxes_unmappable: u64,
+    pub resets_gap: u64,
+    pub resets_coast: u64,
+    pub resets_numerical: u64,
+    /// Cholesky factorisations that needed jitter.
+    pub cholesky_jitter: u64,
+    /// Samples that entered the adaptive-Q window.
+    pub q_samples: u64,
+    /// Axis-steps at which Q* sat at its floor / ceiling.
+    pub q_at_floor: u64,
+    pub q_at_ceiling: u64,
+}
+
+#[derive(Debug, Clone, Copy)]
+struct Pose {
+    t_s: f64,
+    kin: CameraKinematics,
+}
+
+#[derive(Debug, Clone, Copy)]
+struct Track {
+    belief: Belief<N_X>,
+    pose: Pose,
+    /// NED yaw of the target's length axis (box model).
+    heading_rad: f64,
+    heading_from_velocity: bool,
+    t_last_box_s: f64,
+    /// Q per reference step in use.
+    q_diag: StateVector,
+}
+
+/// Result of advancing a track by one step (nothing committed yet).
+struct Advance {
+    track: Track,
+    fusion: Fusion,
+    innovation: Innovation,
+    /// Diagonal of `D_k` per reference step, for the adaptive-Q window.
+    q_sample: Option<StateVector>,
+    jitters: u64,
+    q_adapted: bool,
+    q_at_floor: usize,
+    q_at_ceiling: usize,
+}
+
+/// The target estimator.
+#[derive(Debug, Clone)]
+pub struct TargetEstimator {
+    cfg: EstimatorConfig,
+    intrinsics: Intrinsics,
+    mount: CameraMount,
+    ukf: Ukf<N_X, N_SIGMA>,
+    adaptive: AdaptiveQ,
+    track: Option<Track>,
+    counters: Counters,
+}
+
+impl TargetEstimator {
+    pub fn new(cfg: EstimatorConfig, intrinsics: Intrinsics, mount: CameraMount) -> Result<Self, ConfigError> {
+        cfg.validate("estimator")?;
+        intrinsics.validate("camera")?;
+        let s = cfg.sigma;
+        let ukf = Ukf::new(s.alpha, s.beta, s.kappa)
+            .map_err(|e| ConfigError::new("estimator.sigma", e.to_string()))?;
+        let adaptive = AdaptiveQ::new(cfg.adaptive_q, StateVector::from(cfg.q0_diag));
+        Ok(Self { cfg, intrinsics, mount, ukf, adaptive, track: None, counters: Counters::default() })
+    }
+
+    pub fn config(&self) -> &EstimatorConfig {
+        &self.cfg
+    }
+
+    pub fn counters(&self) -> &Counters {
+        &self.counters
+    }
+
+    /// Scalar operations on the adaptive-Q window so far (cost accounting for tests).
+    pub fn q_window_ops(&self) -> u64 {
+        self.adaptive.ops()
+    }
+
+    /// The box model's heading (NED yaw of the length axis, rad), when tracking.
+    pub fn heading_rad(&self) -> Option<f64> {
+        self.track.map(|t| t.heading_rad)
+    }
+
+    /// Drop the state (the next box reinitialises). Counters are kept.
+    pub fn reset(&mut self) {
+        self.track = None;
+        self.adaptive.reset();
+    }
+
+    /// Advance to `t_s` with the vehicle's pose at `t_s` and fuse `bbox` (real-camera pixels)
+    /// if any, else the camera position only. See the module doc of `estimator`.
+    pub fn step(&mut self, t_s: f64, vehicle: &VehicleState, bbox: Option<&BoxPx>) -> Result<StepReport, EstimatorError> {
+        if let Err(e) = self.check_inputs(t_s, vehicle, bbox) {
+            self.counters.rejected_inputs += 1;
+            return Err(e);
+        }
+        self.counters.steps += 1;
+        let pose = Pose { t_s, kin: camera_kinematics(self.cfg.frame, vehicle, &self.mount) };
+        let meas = bbox.and_then(|b| {
+            let m = self.box_measurement(vehicle, b);
+            if m.is_none() {
+                self.counters.boxes_unmappable += 1;
+            }
+            m
+        });
+        let Some(track) = self.track else {
+            return Ok(self.start(pose, meas.as_ref(), None));
+        };
+        let dt_s = t_s - track.pose.t_s;
+        if dt_s > self.cfg.max_dt_s {
+            self.counters.resets_gap += 1;
+            return Ok(self.start(pose, meas.as_ref(), Some(ResetReason::Gap { dt_s })));
+        }
+        let since_box_s = t_s - track.t_last_box_s;
+        if meas.is_none() && since_box_s > self.cfg.max_coast_s {
+            self.counters.resets_coast += 1;
+            return Ok(self.start(pose, None, Some(ResetReason::Coast { since_box_s })));
+        }
+        match self.advance(&track, &pose, meas.as_ref()) {
+            Ok(adv) => Ok(self.commit(adv, dt_s)),
+            Err(e) => {
+                self.counters.resets_numerical += 1;
+                let reason = ResetReason::Numerical { error: ukf_error_name(e) };
+                Ok(self.start(pose, meas.as_ref(), Some(reason)))
+            }
+        }
+    }
+
+    /// The NIS of a candidate box against the prediction at `t_s` (three box rows), without
+    /// changing anything; `None` when not tracking or when the inputs are unusable.
+    pub fn box_nis(&self, t_s: f64, vehicle: &VehicleState, bbox: &BoxPx) -> Option<f64> {
+        self.check_inputs(t_s, vehicle, Some(bbox)).ok()?;
+        let track = self.track?;
+        let dt_s = t_s - track.pose.t_s;
+        if dt_s > self.cfg.max_dt_s {
+            return None;
+        }
+        let pose = Pose { t_s, kin: camera_kinematics(self.cfg.frame, vehicle, &self.mount) };
+        let m = self.box_measurement(vehicle, bbox)?;
+        let q = self.adaptive.status();
+        let pred = self.predict(&track, &pose, &q.q_diag).ok()?;
+        let ctx = self.context(&pose.kin.R_ne, track.heading_rad);
+        let mp = self.ukf.predict_measurement(&pred.belief, &FullMeasurement(&ctx)).ok()?;
+        mp.rows(BOX_IDX).nis(&m.z, &Matrix3::from_diagonal(&m.r_diag)).ok()
+    }
+
+    /// The current estimate (`None` until initialised).
+    pub fn estimate(&self) -> Option<Estimate> {
+        let t = self.track?;
+        let x = t.belief.x;
+        let R_ne = t.pose.kin.R_ne;
+        let r_ref = Vector3::new(x[POS], x[POS + 1], x[POS + 2]);
+        let v_q_ned_mps = Vector3::new(x[VEL], x[VEL + 1], x[VEL + 2]);
+        let r_c = t.pose.kin.r_c_ned_m;
+        let r_q_ned_m = match self.cfg.target.shape {
+            Shape::Box => r_ref,
+            Shape::Flat => {
+                // The state's point is the centre of the visible side: the centre is half a
+                // width further along the horizontal viewing ray.
+                let ray = r_ref - r_c;
+                let horizontal = Vector3::new(ray.x, ray.y, 0.0);
+                let n = horizontal.norm();
+                if n > 1e-6 { r_ref + horizontal * (0.5 * self.cfg.target.width_m / n) } else { r_ref }
+            }
+        };
+        let P = t.belief.P;
+        Some(Estimate {
+            t_s: t.pose.t_s,
+            frame: self.cfg.frame,
+            x,
+            P,
+            R_ne,
+            r_q_ned_m,
+            v_q_ned_mps,
+            v_q_e_mps: R_ne.inverse() * v_q_ned_mps,
+            velocity_confident: horizontal_velocity_std(&P) < self.cfg.velocity_confident_std_mps,
+            range_m: (r_q_ned_m - r_c).norm(),
+            q_diag: t.q_diag,
+        })
+    }
+
+    fn check_inputs(&self, t_s: f64, vehicle: &VehicleState, bbox: Option<&BoxPx>) -> Result<(), EstimatorError> {
+        if !t_s.is_finite() {
+            return Err(EstimatorError::NonFiniteInput { what: "t_s" });
+        }
+        if !vehicle.is_finite() {
+            return Err(EstimatorError::NonFiniteInput { what: "vehicle state" });
+        }
+        if let Some(b) = bbox {
+            if !b.is_well_formed() {
+                return Err(EstimatorError::MalformedBox(*b));
+            }
+        }
+        if let Some(t) = &self.track {
+            if t_s < t.pose.t_s {
+                return Err(EstimatorError::TimeWentBackwards { t_s, last_s: t.pose.t_s });
+            }
+        }
+        Ok(())
+    }
+
+    /// The box as the filter measures it: mapped into the estimator frame (exact centre,
+    /// first-order area), with the variances of its rows. `None` if it maps behind the
+    /// level camera.
+    fn box_measurement(&self, vehicle: &VehicleState, b: &BoxPx) -> Option<BoxMeasurement> {
+        let f: ImageFeature = self.intrinsics.feature(b);
+        let R_ec = geometry::R_ec(self.cfg.frame, vehicle, &self.mount);
+        let g = geometry::rotate_feature(&f, &R_ec)?;
+        let (u, v) = self.intrinsics.to_pixels(g.x1, g.x2);
+        let area_scale = g.area_px2 / f.area_px2;
+        let var_area = match self.cfg.r_area {
+            AreaNoise::Fixed => self.cfg.r_diag[2],
+            AreaNoise::EdgeNoise => {
+                let (w, h) = (b.width_px(), b.height_px());
+                2.0 * self.cfg.edge_noise_px.powi(2) * (w * w + h * h) * area_scale * area_scale
+            }
+        };
+        let (z3, r3) = match self.cfg.area_measurement {
+            AreaMeasurement::Area => (g.area_px2, var_area),
+            AreaMeasurement::Sqrt => (g.area_px2.sqrt(), var_area / (4.0 * g.area_px2)),
+        };
+        let m = BoxMeasurement {
+            z: Vector3::new(u, v, z3),
+            r_diag: Vector3::new(self.cfg.r_diag[0], self.cfg.r_diag[1], r3),
+            area_px2: g.area_px2,
+        };
+        (m.z.iter().chain(m.r_diag.iter()).all(|v| v.is_finite()) && r3 > 0.0).then_some(m)
+    }
+
+    fn context(&self, R_ne: &Rotation3<f64>, heading_rad: f64) -> MeasurementContext {
+        let shape = ShapeGeometry::new(&self.cfg.target, heading_rad, R_ne.matrix());
+        context(&self.intrinsics, R_ne.matrix(), self.cfg.area_measurement, self.cfg.x3_min_per_m, shape)
+    }
+
+    /// The camera's motion between the track's pose and `now`.
+    fn motion(&self, prev: &Pose, now: &Pose) -> CameraMotion {
+        let dt = now.t_s - prev.t_s;
+        let w_e_radps = match self.cfg.rates {
+            RateSource::PoseDelta if dt > 0.0 => (prev.kin.R_ne.inverse() * now.kin.R_ne).scaled_axis() / dt,
+            _ => 0.5 * (prev.kin.w_e_radps + now.kin.w_e_radps),
+        };
+        let v_c_ned_mps = 0.5 * (prev.kin.R_ne * prev.kin.v_e_mps + now.kin.R_ne * now.kin.v_e_mps);
+        CameraMotion { R_ne0: prev.kin.R_ne, w_e_radps, v_c_ned_mps }
+    }
+
+    /// Predicts the track to `pose` (a zero interval predicts nothing).
+    fn predict(&self, track: &Track, pose: &Pose, q_ref: &StateVector) -> Result<Prediction<N_X>, UkfError> {
+        let dt = pose.t_s - track.pose.t_s;
+        if !(dt > 0.0) {
+            return Ok(Prediction { belief: track.belief, spread: track.belief.P, jittered: false });
+        }
+        let f = TargetProcess::new(&self.motion(&track.pose, pose), dt);
+        let Q = StateCovariance::from_diagonal(&(q_ref * (dt / self.cfg.q_reference_dt_s)));
+        self.ukf.predict(&track.belief, &f, &Q)
+    }
+
+    fn r_rc(&self) -> Matrix3<f64> {
+        Matrix3::from_diagonal(&Vector3::new(self.cfg.r_diag[3], self.cfg.r_diag[4], self.cfg.r_diag[5]))
+    }
+
+    fn advance(&self, track: &Track, pose: &Pose, meas: Option<&BoxMeasurement>) -> Result<Advance, UkfError> {
+        let dt = pose.t_s - track.pose.t_s;
+        let q = self.adaptive.status();
+        let pred = self.predict(track, pose, &q.q_diag)?;
+        let ctx = self.context(&pose.kin.R_ne, track.heading_rad);
+        let mp = self.ukf.predict_measurement(&pred.belief, &FullMeasurement(&ctx))?;
+        let jitters = pred.jittered as u64 + mp.jittered as u64;
+        let r_c = pose.kin.r_c_ned_m;
+        let R_rc = self.r_rc();
+        let r_box = meas.map_or(Vector3::new(self.cfg.r_diag[0], self.cfg.r_diag[1], self.cfg.r_diag[2]), |m| m.r_diag);
+        let mut R_full = SMatrix::<f64, Z_ROWS, Z_ROWS>::zeros();
+        for i in 0..3 {
+            R_full[(i, i)] = r_box[i];
+            R_full[(i + 3, i + 3)] = R_rc[(i, i)];
+        }
+        let box_nis = match meas {
+            Some(m) => Some(mp.rows(BOX_IDX).nis(&m.z, &Matrix3::from_diagonal(&m.r_diag))?),
+            None => None,
+        };
+        let (belief, fusion, delta_x, nu_box) = match (meas, box_nis) {
+            (Some(m), Some(nis)) if nis <= self.cfg.nis_gate_box => {
+                let z = SVector::<f64, Z_ROWS>::from([m.z.x, m.z.y, m.z.z, r_c.x, r_c.y, r_c.z]);
+                let c = self.ukf.correct(&pred.belief, &mp, &z, &R_full)?;
+                let nu_box = Vector3::new(c.innovation[0], c.innovation[1], c.innovation[2]);
+                (c.belief, Fusion::Fused { nis }, Some(c.K * c.innovation), Some(nu_box))
+            }
+            (m, nis) => {
+                let c = self.ukf.correct(&pred.belief, &mp.rows(RC_IDX), &r_c, &R_rc)?;
+                let nu_box = m.map(|m| m.z - Vector3::new(mp.z[0], mp.z[1], mp.z[2]));
+                let fusion = match nis {
+                    Some(nis) => Fusion::BoxRejected { nis },
+                    None => Fusion::CameraOnly,
+                };
+                (c.belief, fusion, None, nu_box)
+            }
+        };
+        // D_k = P_k + K ε εᵀ Kᵀ − S_pred (diagonal), per reference step; only from steps
+        // that fused a box and integrated an interval.
+        let q_sample = match delta_x {
+            Some(dx) if dt > 0.0 => {
+                let per_ref = self.cfg.q_reference_dt_s / dt;
+                Some(StateVector::from_fn(|i, _| (belief.P[(i, i)] + dx[i] * dx[i] - pred.spread[(i, i)]) * per_ref))
+            }
+            _ => None,
+        };
+        let fused_box = matches!(fusion, Fusion::Fused { .. });
+        let mut next = Track {
+            belief,
+            pose: *pose,
+            heading_rad: track.heading_rad,
+            heading_from_velocity: track.heading_from_velocity,
+            t_last_box_s: if fused_box { pose.t_s } else { track.t_last_box_s },
+            q_diag: q.q_diag,
+        };
+        self.update_heading(&mut next);
+        let nu_rc = r_c - Vector3::new(mp.z[3], mp.z[4], mp.z[5]);
+        Ok(Advance {
+            track: next,
+            fusion,
+            innovation: Innovation { z_pred: mp.z, S: mp.Pzz + R_full, nu_box, nu_rc },
+            q_sample,
+            jitters,
+            q_adapted: q.adapted,
+            q_at_floor: q.at_floor,
+            q_at_ceiling: q.at_ceiling,
+        })
+    }
+
+    fn commit(&mut self, adv: Advance, dt_s: f64) -> StepReport {
+        let c = &mut self.counters;
+        c.cholesky_jitter += adv.jitters;
+        c.q_at_floor += adv.q_at_floor as u64;
+        c.q_at_ceiling += adv.q_at_ceiling as u64;
+        match adv.fusion {
+            Fusion::Fused { .. } => c.fused += 1,
+            Fusion::BoxRejected { .. } => c.box_rejected += 1,
+            Fusion::CameraOnly => c.camera_only += 1,
+            _ => {}
+        }
+        if let Some(d) = adv.q_sample {
+            self.adaptive.push(&d);
+            c.q_samples += 1;
+        }
+        self.track = Some(adv.track);
+        StepReport {
+            t_s: adv.track.pose.t_s,
+            dt_s,
+            fusion: adv.fusion,
+            innovation: Some(adv.innovation),
+            q_adapted: adv.q_adapted,
+        }
+    }
+
+    /// Drops any state (after `reason`) and starts from the box, if there is one.
+    fn start(&mut self, pose: Pose, meas: Option<&BoxMeasurement>, reason: Option<ResetReason>) -> StepReport {
+        if reason.is_some() {
+            self.reset();
+        }
+        let fusion = match (meas.and_then(|m| self.initial_track(&pose, m)), reason) {
+            (Some(track), _) => {
+                self.track = Some(track);
+                self.counters.initialisations += 1;
+                Fusion::Initialised { after_reset: reason }
+            }
+            (None, Some(reason)) => Fusion::Reset { reason },
+            (None, None) => Fusion::Waiting,
+        };
+        StepReport { t_s: pose.t_s, dt_s: 0.0, fusion, innovation: None, q_adapted: false }
+    }
+
+    /// The track a first box gives: features from the box, position from the camera and
+    /// the ray, zero velocity with a large variance; the covariance of the position follows
+    /// the features' through the Jacobian (so `r_c = r_q − R p` holds from the start).
+    fn initial_track(&self, pose: &Pose, m: &BoxMeasurement) -> Option<Track> {
+        let R_ne = pose.kin.R_ne;
+        let flat_area = self.cfg.target.side_area_m2();
+        // The box model's heading before any velocity: the long side faces the camera.
+        let guess = initial_features(&self.context(&R_ne, 0.0), m, flat_area);
+        let heading_rad = facing_heading(&(R_ne * Vector3::new(guess.x, guess.y, 1.0)));
+        let f = initial_features(&self.context(&R_ne, heading_rad), m, flat_area);
+        if !(f.z > self.cfg.x3_min_per_m && f.iter().all(|v| v.is_finite())) {
+            return None;
+        }
+        let fx = self.intrinsics.fx;
+        let fy = self.intrinsics.fy;
+        let rel_meas = m.r_diag.z.sqrt() / m.z.z
+            * match self.cfg.area_measurement {
+                AreaMeasurement::Area => 0.5,
+                AreaMeasurement::Sqrt => 1.0,
+            };
+        let rel_x3 = (self.cfg.init_x3_rel_std.powi(2) + rel_meas * rel_meas).sqrt();
+        let Pf = Matrix3::from_diagonal(&Vector3::new(m.r_diag.x / (fx * fx), m.r_diag.y / (fy * fy), (rel_x3 * f.z).powi(2)));
+        let J = position_jacobian(R_ne.matrix(), &f);
+        let r_q = pose.kin.r_c_ned_m + R_ne * (Vector3::new(f.x, f.y, 1.0) / f.z);
+        let mut x = StateVector::zeros();
+        x[X1] = f.x;
+        x[X2] = f.y;
+        x[X3] = f.z;
+        x.fixed_rows_mut::<3>(POS).copy_from(&r_q);
+        let mut P = StateCovariance::zeros();
+        P.fixed_view_mut::<3, 3>(X1, X1).copy_from(&Pf);
+        P.fixed_view_mut::<3, 3>(POS, X1).copy_from(&(J * Pf));
+        P.fixed_view_mut::<3, 3>(X1, POS).copy_from(&(Pf * J.transpose()));
+        P.fixed_view_mut::<3, 3>(POS, POS).copy_from(&(J * Pf * J.transpose() + self.r_rc()));
+        P.fixed_view_mut::<3, 3>(VEL, VEL).copy_from(&(Matrix3::identity() * self.cfg.init_velocity_std_mps.powi(2)));
+        let belief = Belief { x, P };
+        belief.is_finite().then_some(Track {
+            belief,
+            pose: *pose,
+            heading_rad,
+            heading_from_velocity: false,
+            t_last_box_s: pose.t_s,
+            q_diag: *self.adaptive.q0(),
+        })
+    }
+
+    /// The box model's heading: the velocity's once it is confident and fast enough; until
+    /// then, the long side faces the camera.
+    fn update_heading(&self, t: &mut Track) {
+        let x = &t.belief.x;
+        let v = Vector3::new(x[VEL], x[VEL + 1], 0.0);
+        if horizontal_velocity_std(&t.belief.P) < self.cfg.velocity_confident_std_mps && v.norm() > self.cfg.target.heading_min_speed_mps {
+            t.heading_rad = v.y.atan2(v.x);
+            t.heading_from_velocity = true;
+        } else if !t.heading_from_velocity {
+            let ray = Vector3::new(x[POS], x[POS + 1], x[POS + 2]) - t.pose.kin.r_c_ned_m;
+            t.heading_rad = facing_heading(&ray);
+        }
+    }
+}
+
+/// The larger standard deviation of the horizontal (north, east) velocity (m/s).
+pub fn horizontal_velocity_std(P: &StateCovariance) -> f64 {
+    let (a, b, d) = (P[(VEL, VEL)], P[(VEL, VEL + 1)], P[(VEL + 1, VEL + 1)]);
+    (0.5 * (a + d) + (0.25 * (a - d) * (a - d) + b * b).sqrt()).max(0.0).sqrt()
+}
+
+/// The heading that puts the target's long side square to a horizontal viewing ray (NED).
+fn facing_heading(ray_ned: &Vector3<f64>) -> f64 {
+    ray_ned.y.atan2(ray_ned.x) + std::f64::consts::FRAC_PI_2
+}
+
+fn ukf_error_name(e: UkfError) -> &'static str {
+    match e {
+        UkfError::CovarianceNotPositiveDefinite => "covariance not positive definite",
+        UkfError::InnovationNotPositiveDefinite => "innovation covariance not positive definite",
+        UkfError::NonFinite => "non-finite model output",
+        UkfError::BadParameters => "bad sigma-point parameters",
+    }
+}
