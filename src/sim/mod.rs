@@ -9,8 +9,14 @@
 //! but its own seeded generator (`rng`).
 //!
 //! Layout: `rng` (deterministic PRNG), `trajectory` (target motion), `world` (target box,
-//! projection, detector model), `vehicle` (multirotor), `scenario` (TOML files, built-ins).
+//! projection, detector model), `vehicle` (multirotor), `scenario` (TOML files, built-ins),
+//! `metrics` (the per-tick record and every reported figure), `plot` (SVG charts), `record` (CSV and figures),
+//! `closed_loop` (one run of the whole loop).
 
+pub mod closed_loop;
+pub mod metrics;
+pub mod plot;
+pub mod record;
 pub mod rng;
 pub mod scenario;
 pub mod trajectory;

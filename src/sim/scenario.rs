@@ -13,6 +13,8 @@ use serde::{Deserialize, Serialize};
 
 use crate::camera::Intrinsics;
 use crate::config::{parse_toml, ConfigError, Validate};
+use crate::controller::{ControllerConfig, EnvelopeConfig};
+use crate::estimator::EstimatorConfig;
 use crate::geometry::CameraMount;
 use crate::sim::trajectory::{Segment, TargetState, Trajectory};
 use crate::sim::vehicle::VehicleConfig;
@@ -203,6 +205,14 @@ pub struct Scenario {
     pub vehicle: VehicleConfig,
     #[serde(default)]
     pub metrics: MetricsConfig,
+    /// The estimator's configuration for this scenario (its own defaults where absent): the
+    /// right measurement noise depends on the scenario's detector.
+    #[serde(default)]
+    pub estimator: EstimatorConfig,
+    #[serde(default)]
+    pub controller: ControllerConfig,
+    #[serde(default)]
+    pub envelope: EnvelopeConfig,
 }
 
 impl Validate for Scenario {
@@ -217,7 +227,10 @@ impl Validate for Scenario {
         self.target.validate("target")?;
         self.detector.validate("detector")?;
         self.vehicle.validate("vehicle")?;
-        self.metrics.validate("metrics")
+        self.metrics.validate("metrics")?;
+        self.estimator.validate("estimator")?;
+        self.controller.validate("controller")?;
+        self.envelope.validate("envelope")
     }
 }
 

@@ -203,6 +203,18 @@ pub enum Outcome {
     Dropout,
 }
 
+impl Outcome {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Outcome::Detected => "detected",
+            Outcome::Behind => "behind",
+            Outcome::OutOfView => "out_of_view",
+            Outcome::Occluded => "occluded",
+            Outcome::Dropout => "dropout",
+        }
+    }
+}
+
 /// One camera frame's result.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Detection {
