@@ -85,6 +85,22 @@ pub struct StepReport {
     pub innovation: Option<Innovation>,
     /// Whether Q came from the adaptive estimate (rather than Q0) this step.
     pub q_adapted: bool,
+    /// What the filter was fed this step (absent at initialisation and resets): enough to
+    /// replay the step through another implementation of the same filter.
+    pub inputs: Option<StepInputs>,
+}
+
+/// The model inputs of one step, in the estimator frame.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StepInputs {
+    /// The camera's motion over the interval (`dt_s = 0`: nothing was integrated).
+    pub motion: CameraMotion,
+    /// Estimator frame → NED at the measurement.
+    pub R_ne: Rotation3<f64>,
+    /// The measured camera position (m, NED), fused with the `r_diag` variances.
+    pub r_c_ned_m: Vector3<f64>,
+    /// The box as measured in the estimator frame, if there was a usable one.
+    pub measured_box: Option<BoxMeasurement>,
 }
 
 /// Counts of everything that happened, for the records and the tests.
@@ -131,6 +147,7 @@ struct Track {
 /// Result of advancing a track by one step (nothing committed yet).
 struct Advance {
     track: Track,
+    inputs: StepInputs,
     fusion: Fusion,
     innovation: Innovation,
     /// Diagonal of `D_k` per reference step, for the adaptive-Q window.
@@ -239,7 +256,7 @@ impl TargetEstimator {
         let pose = Pose { t_s, kin: camera_kinematics(self.cfg.frame, vehicle, &self.mount) };
         let m = self.box_measurement(vehicle, bbox)?;
         let q = self.adaptive.status();
-        let pred = self.predict(&track, &pose, &q.q_diag).ok()?;
+        let (pred, _) = self.predict(&track, &pose, &q.q_diag).ok()?;
         let ctx = self.context(&pose.kin.R_ne, track.heading_rad);
         let mp = self.ukf.predict_measurement(&pred.belief, &FullMeasurement(&ctx)).ok()?;
         mp.rows(BOX_IDX).nis(&m.z, &Matrix3::from_diagonal(&m.r_diag)).ok()
@@ -344,15 +361,17 @@ impl TargetEstimator {
         CameraMotion { R_ne0: prev.kin.R_ne, w_e_radps, v_c_ned_mps }
     }
 
-    /// Predicts the track to `pose` (a zero interval predicts nothing).
-    fn predict(&self, track: &Track, pose: &Pose, q_ref: &StateVector) -> Result<Prediction<N_X>, UkfError> {
+    /// Predicts the track to `pose` (a zero interval predicts nothing), and the camera
+    /// motion it used.
+    fn predict(&self, track: &Track, pose: &Pose, q_ref: &StateVector) -> Result<(Prediction<N_X>, CameraMotion), UkfError> {
         let dt = pose.t_s - track.pose.t_s;
+        let motion = self.motion(&track.pose, pose);
         if !(dt > 0.0) {
-            return Ok(Prediction { belief: track.belief, spread: track.belief.P, jittered: false });
+            return Ok((Prediction { belief: track.belief, spread: track.belief.P, jittered: false }, motion));
         }
-        let f = TargetProcess::new(&self.motion(&track.pose, pose), dt);
+        let f = TargetProcess::new(&motion, dt);
         let Q = StateCovariance::from_diagonal(&(q_ref * (dt / self.cfg.q_reference_dt_s)));
-        self.ukf.predict(&track.belief, &f, &Q)
+        Ok((self.ukf.predict(&track.belief, &f, &Q)?, motion))
     }
 
     fn r_rc(&self) -> Matrix3<f64> {
@@ -362,7 +381,7 @@ impl TargetEstimator {
     fn advance(&self, track: &Track, pose: &Pose, meas: Option<&BoxMeasurement>) -> Result<Advance, UkfError> {
         let dt = pose.t_s - track.pose.t_s;
         let q = self.adaptive.status();
-        let pred = self.predict(track, pose, &q.q_diag)?;
+        let (pred, motion) = self.predict(track, pose, &q.q_diag)?;
         let ctx = self.context(&pose.kin.R_ne, track.heading_rad);
         let mp = self.ukf.predict_measurement(&pred.belief, &FullMeasurement(&ctx))?;
         let jitters = pred.jittered as u64 + mp.jittered as u64;
@@ -417,6 +436,7 @@ impl TargetEstimator {
         let nu_rc = r_c - Vector3::new(mp.z[3], mp.z[4], mp.z[5]);
         Ok(Advance {
             track: next,
+            inputs: StepInputs { motion, R_ne: pose.kin.R_ne, r_c_ned_m: r_c, measured_box: meas.copied() },
             fusion,
             innovation: Innovation { z_pred: mp.z, S: mp.Pzz + R_full, nu_box, nu_rc },
             q_sample,
@@ -449,6 +469,7 @@ impl TargetEstimator {
             fusion: adv.fusion,
             innovation: Some(adv.innovation),
             q_adapted: adv.q_adapted,
+            inputs: Some(adv.inputs),
         }
     }
 
@@ -466,7 +487,7 @@ impl TargetEstimator {
             (None, Some(reason)) => Fusion::Reset { reason },
             (None, None) => Fusion::Waiting,
         };
-        StepReport { t_s: pose.t_s, dt_s: 0.0, fusion, innovation: None, q_adapted: false }
+        StepReport { t_s: pose.t_s, dt_s: 0.0, fusion, innovation: None, q_adapted: false, inputs: None }
     }
 
     /// The track a first box gives: features from the box, position from the camera and
