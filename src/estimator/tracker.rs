@@ -570,3 +570,59 @@ fn ukf_error_name(e: UkfError) -> &'static str {
         UkfError::BadParameters => "bad sigma-point parameters",
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::estimator::synthetic::{stream, Sample, SyntheticConfig};
+
+    fn warmed(n: usize) -> (TargetEstimator, Vec<Sample>) {
+        let k = Intrinsics::default();
+        let s = stream(&SyntheticConfig { steps: n + 10, dropout_prob: 0.0, ..SyntheticConfig::default() }, &k, &CameraMount::default());
+        let mut est = TargetEstimator::new(EstimatorConfig::default(), k, CameraMount::default()).unwrap();
+        for x in &s[..n] {
+            est.step(x.t_s, &x.vehicle, x.bbox.as_ref()).unwrap();
+        }
+        (est, s)
+    }
+
+    fn finite(est: &TargetEstimator) -> bool {
+        est.estimate().is_some_and(|e| e.x.iter().chain(e.P.iter()).all(|v| v.is_finite()))
+    }
+
+    #[test]
+    fn a_semidefinite_covariance_is_rescued_by_jitter() {
+        let (mut est, s) = warmed(100);
+        let track = est.track.as_mut().unwrap();
+        // Rank one: Cholesky fails without jitter.
+        let v = StateVector::from_fn(|i, _| track.belief.P[(i, i)].sqrt());
+        track.belief.P = v * v.transpose();
+        let x = &s[100];
+        let rep = est.step(x.t_s, &x.vehicle, x.bbox.as_ref()).unwrap();
+        assert!(est.counters().cholesky_jitter >= 1, "{:?}", est.counters());
+        assert!(!matches!(rep.fusion, Fusion::Reset { .. } | Fusion::Initialised { .. }), "{rep:?}");
+        assert!(finite(&est));
+    }
+
+    #[test]
+    fn an_indefinite_or_non_finite_covariance_resets_and_restarts_from_the_box() {
+        for bad in [-StateCovariance::identity(), StateCovariance::from_element(f64::NAN)] {
+            let (mut est, s) = warmed(100);
+            est.track.as_mut().unwrap().belief.P = bad;
+            let x = &s[100];
+            let rep = est.step(x.t_s, &x.vehicle, x.bbox.as_ref()).unwrap();
+            assert!(
+                matches!(rep.fusion, Fusion::Initialised { after_reset: Some(ResetReason::Numerical { .. }) }),
+                "{rep:?}"
+            );
+            assert_eq!(est.counters().resets_numerical, 1);
+            assert!(finite(&est));
+            // Without a box, the same failure leaves no estimate rather than a bad one.
+            let (mut est, s) = warmed(100);
+            est.track.as_mut().unwrap().belief.P = bad;
+            let rep = est.step(s[100].t_s, &s[100].vehicle, None).unwrap();
+            assert!(matches!(rep.fusion, Fusion::Reset { reason: ResetReason::Numerical { .. } }), "{rep:?}");
+            assert!(est.estimate().is_none());
+        }
+    }
+}
