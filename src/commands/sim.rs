@@ -160,11 +160,15 @@ pub fn main(args: Args) -> anyhow::Result<()> {
         writeln!(lock)?;
         return Ok(());
     }
-    print_tables(&scenario, &results);
+    let mut text = tables(&scenario, &results);
     if !args.no_files {
-        println!("\nwrote {}", args.out.display());
+        text.push_str(&format!("\nwrote {}\n", args.out.display()));
     }
-    Ok(())
+    // A closed pipe (`| head`) is not an error worth a panic.
+    match std::io::stdout().lock().write_all(text.as_bytes()) {
+        Err(e) if e.kind() != std::io::ErrorKind::BrokenPipe => Err(e.into()),
+        _ => Ok(()),
+    }
 }
 
 fn slug(label: &str) -> String {
@@ -261,8 +265,10 @@ const ROWS: &[Row] = &[
     ("wall (s)", |m| m.wall_s, 3),
 ];
 
-fn print_tables(scenario: &Scenario, results: &[VariantResult]) {
-    println!("scenario `{}`: {}", scenario.name, scenario.description);
+fn tables(scenario: &Scenario, results: &[VariantResult]) -> String {
+    use std::fmt::Write as _;
+    let mut o = String::new();
+    let _ = writeln!(o, "scenario `{}`: {}", scenario.name, scenario.description);
     // Columns: one per variant (its mean); with one variant and several seeds, one per seed
     // and the mean.
     let (headers, columns): (Vec<String>, Vec<&Metrics>) = if results.len() == 1 && results[0].runs.len() > 1 {
@@ -278,20 +284,21 @@ fn print_tables(scenario: &Scenario, results: &[VariantResult]) {
         (results.iter().map(|r| r.label.clone()).collect(), results.iter().map(|r| if r.runs.len() > 1 { &r.mean } else { &r.runs[0] }).collect())
     };
     let w = headers.iter().map(|h| h.len()).max().unwrap_or(8).max(9);
-    print!("{:<26}", "");
+    let _ = write!(o, "{:<26}", "");
     for h in &headers {
-        print!(" {h:>w$}");
+        let _ = write!(o, " {h:>w$}");
     }
-    println!();
+    let _ = writeln!(o);
     for (name, get, dec) in ROWS {
-        print!("{name:<26}");
+        let _ = write!(o, "{name:<26}");
         for m in &columns {
-            print!(" {:>w$.dec$}", get(m), dec = *dec);
+            let _ = write!(o, " {:>w$.dec$}", get(m), dec = *dec);
         }
-        println!();
+        let _ = writeln!(o);
     }
     for r in results.iter().filter(|r| r.runs.len() > 1) {
-        println!(
+        let _ = writeln!(
+            o,
             "{}: ANEES over {} runs {:.2}, 95% band [{:.2}, {:.2}], per-frame ANEES inside the band {:.1}% of frames",
             r.label,
             r.runs.len(),
@@ -301,6 +308,7 @@ fn print_tables(scenario: &Scenario, results: &[VariantResult]) {
             r.anees_in_band_pct
         );
     }
+    o
 }
 
 /// A progress bar on stderr, only when stderr is a terminal and the work has taken more than

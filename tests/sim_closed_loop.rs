@@ -1,0 +1,107 @@
+//! The whole loop in simulation, on short pieces of the built-in scenarios: it must track,
+//! it must be deterministic, and the things that make it work (the viewing-angle law's
+//! sign, coasting through blackouts) must show when they are broken.
+
+use boxtrack::geometry::{wrap_pi, Frame};
+use boxtrack::sim::closed_loop::{run, RunOutput, Variant};
+use boxtrack::sim::metrics::Metrics;
+use boxtrack::sim::scenario::Scenario;
+
+fn scenario(name: &str, duration_s: f64) -> Scenario {
+    let (mut s, _) = Scenario::load(name).expect("built-in scenario");
+    s.duration_s = duration_s;
+    s
+}
+
+fn sim(s: &Scenario, v: Variant) -> RunOutput {
+    run(s, &v, &mut |_| {}).expect("run")
+}
+
+/// Mean |ψ − ψ_exp| (deg) over the ticks after `from_s` where ψ is defined.
+fn mean_angle_error_deg(out: &RunOutput, from_s: f64) -> f64 {
+    let errs: Vec<f64> = out
+        .samples
+        .iter()
+        .filter(|s| s.t_s >= from_s)
+        .filter_map(|s| s.psi_rad)
+        .map(|psi| wrap_pi(psi + std::f64::consts::FRAC_PI_2).abs().to_degrees())
+        .collect();
+    assert!(errs.len() > 100, "ψ must be defined for most of the run ({} ticks)", errs.len());
+    errs.iter().sum::<f64>() / errs.len() as f64
+}
+
+/// The first 30 s of the paper's scenario (time-varying velocity, up to 3.2 m/s with
+/// turns): the target stays in view, the estimate is within a few per cent of range, and
+/// the distance is held. A lost target, a diverging distance or a broken estimator fails.
+#[test]
+fn paper_opening_is_tracked() {
+    let out = sim(&scenario("paper", 30.0), Variant::default());
+    let m = &out.metrics;
+    assert!(m.in_fov_pct >= 99.5, "{m:?}");
+    // Measured (seed 1): 3.3% mean, 6.3% p95, 0.19 m/s, 0.37 m. A lost target gives tens of
+    // per cent and metres.
+    assert!(m.pos_err_pct_mean < 5.0 && m.pos_err_pct_p95 < 10.0, "{m:?}");
+    assert!(m.vel_rmse < 0.35, "{m:?}");
+    assert!(m.dist_err_rms < 0.6, "{m:?}");
+    assert_eq!(m.estimator_resets, 0, "{m:?}");
+    assert!(mean_angle_error_deg(&out, 10.0) < 20.0);
+}
+
+/// The paper's real-camera formulation must also track (it is the comparison baseline).
+#[test]
+fn camera_frame_also_tracks() {
+    let out = sim(&scenario("paper", 20.0), Variant { frame: Some(Frame::Camera), ..Variant::default() });
+    let m = &out.metrics;
+    assert!(m.in_fov_pct >= 99.0 && m.pos_err_pct_mean < 5.0, "{m:?}");
+}
+
+/// With the viewing-angle law's sign reversed, the camera is pushed away from the target's
+/// side instead of towards it: the viewing angle must end up far from −90°.
+#[test]
+fn reversed_angle_law_loses_the_side_view() {
+    let s = scenario("paper", 30.0);
+    let good = sim(&s, Variant::default());
+    let bad = sim(&s, Variant { reverse_angle_law: true, ..Variant::default() });
+    let (e_good, e_bad) = (mean_angle_error_deg(&good, 10.0), mean_angle_error_deg(&bad, 10.0));
+    assert!(e_good < 20.0, "correct sign: mean |ψ − ψ_exp| = {e_good:.1}°");
+    assert!(e_bad > 45.0 && e_bad > 3.0 * e_good, "reversed sign must fail: {e_bad:.1}° vs {e_good:.1}°");
+}
+
+fn without_wall(m: &Metrics) -> Metrics {
+    Metrics { wall_s: 0.0, ..m.clone() }
+}
+
+/// Same seed, same numbers (everything but the wall time); another seed, other numbers.
+#[test]
+fn runs_are_deterministic_per_seed() {
+    let s = scenario("paper", 8.0);
+    let a = sim(&s, Variant { seed: Some(7), ..Variant::default() });
+    let b = sim(&s, Variant { seed: Some(7), ..Variant::default() });
+    let c = sim(&s, Variant { seed: Some(8), ..Variant::default() });
+    assert_eq!(without_wall(&a.metrics), without_wall(&b.metrics));
+    assert_eq!(
+        serde_json::to_string(&without_wall(&a.metrics)).unwrap(),
+        serde_json::to_string(&without_wall(&b.metrics)).unwrap()
+    );
+    assert_ne!(a.metrics.pos_err_pct_mean, c.metrics.pos_err_pct_mean);
+}
+
+/// Blackouts of 2–3 s: the loop coasts on the prediction and sees the target again after
+/// every one of them.
+#[test]
+fn every_blackout_is_followed_by_reacquisition() {
+    let out = sim(&scenario("occlusions", 40.0), Variant::default());
+    let m = &out.metrics;
+    assert!(m.occlusions >= 2, "{m:?}");
+    assert_eq!(m.reacquired, m.occlusions, "{m:?}");
+    assert!(m.max_reacquire_s < 1.0, "{m:?}");
+    assert!(m.in_fov_pct >= 99.0, "{m:?}");
+}
+
+/// Setpoints never stop: every tick has a finite setpoint, including those without a box.
+#[test]
+fn setpoints_are_finite_on_every_tick() {
+    let out = sim(&scenario("occlusions", 15.0), Variant::default());
+    assert!(out.samples.iter().any(|s| s.is_frame && s.bbox.is_none()));
+    assert!(out.samples.iter().all(|s| s.setpoint.is_finite()));
+}
