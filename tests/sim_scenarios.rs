@@ -36,7 +36,7 @@ fn a_file_with_a_mistake_names_the_key() {
         ("yaw_deg = 180.0", "yaw_deg = 180.0\nyaw_dgr = 1.0", "vehicle.yaw_dgr"),
         ("nis_gate_box = 50.0", "nis_gate_box = -1.0", "estimator.nis_gate_box"),
         ("max_distance_from_home_m = 2000.0", "max_distance_from_home_m = 0.0", "envelope.max_distance_from_home_m"),
-        ("shape = \"flat\"", "shape = \"round\"", "estimator.target.shape"),
+        ("shape = \"box\"", "shape = \"round\"", "estimator.target.shape"),
     ];
     for (from, to, key) in cases {
         assert!(paper_text().contains(from), "fixture `{from}`");

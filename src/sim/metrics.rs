@@ -266,3 +266,26 @@ fn reacquisition(samples: &[Sample], occlusions: &[(f64, f64)]) -> (usize, usize
     }
     (ended, reacquired, longest)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn chi2_bands_match_the_reference_quantiles() {
+        // notes/ukf.md §4 (scipy): χ²(3) [0.216, 9.348], χ²(6) [1.237, 14.449].
+        let (lo, hi) = chi2_band_95(3);
+        assert!((lo - 0.216).abs() < 1e-3 && (hi - 9.348).abs() < 1e-3);
+        // Wilson–Hilferty above the table: χ²(30)/5 = [3.359, 9.395] (scipy: 16.791, 46.979).
+        let (lo, hi) = anees_band(5);
+        assert!((lo - 16.791 / 5.0).abs() < 0.02 && (hi - 46.979 / 5.0).abs() < 0.02, "{lo} {hi}");
+    }
+
+    #[test]
+    fn percentile_is_nearest_rank() {
+        let xs: Vec<f64> = (1..=100).map(f64::from).collect();
+        assert_eq!(percentile(xs.clone(), 95.0), 95.0);
+        assert_eq!(percentile(xs, 100.0), 100.0);
+        assert!(percentile(vec![], 50.0).is_nan());
+    }
+}
