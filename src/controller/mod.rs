@@ -32,3 +32,4 @@ impl Setpoint {
         self.v_ned_mps.iter().all(|v| v.is_finite()) && self.yaw_rate_radps.is_finite()
     }
 }
+pub mod body_rate;
