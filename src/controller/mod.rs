@@ -20,6 +20,7 @@
 use nalgebra::Vector3;
 
 pub mod angle;
+pub mod body_rate;
 pub mod config;
 pub mod envelope;
 pub mod ibvs;
@@ -44,4 +45,3 @@ impl Setpoint {
         self.v_ned_mps.iter().all(|v| v.is_finite()) && self.yaw_rate_radps.is_finite()
     }
 }
-pub mod body_rate;

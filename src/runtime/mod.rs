@@ -5,4 +5,5 @@
 //! (`live`). Must never: contain estimation or control maths (those live in `estimator` and
 //! `controller`), or command the vehicle outside the supervisor's rules.
 
+pub mod config;
 pub mod supervisor;
