@@ -1,0 +1,469 @@
+//! A fake autopilot on loopback UDP for the `run` integration tests and the latency bench.
+//!
+//! Owns: one UDP socket on 127.0.0.1:0 that behaves like the companion port of a PX4 or
+//! ArduPilot vehicle: it sends HEARTBEAT (1 Hz, and at once on every mode change), ATTITUDE
+//! and LOCAL_POSITION_NED (50 Hz) once it has heard a peer; answers COMMAND_LONG with
+//! COMMAND_ACK (DO_SET_MODE switches its mode; PX4 refuses offboard without a live setpoint
+//! stream); flies a point-mass kinematics from velocity setpoints while in offboard/GUIDED;
+//! and records every frame it receives. Must never: bind anything but 127.0.0.1, or sleep as
+//! synchronisation (tests wait on `wait_until`, which wakes on every received frame).
+#![allow(dead_code)]
+
+use std::net::SocketAddr;
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use mavlink::dialects::ardupilotmega::{self as apm, MavMessage};
+use mavlink::{MAVLinkMessageRaw, MAVLinkV2MessageRaw, MavHeader, MavlinkVersion, Message, SigningConfig, SigningData};
+use tokio::net::UdpSocket;
+use tokio::sync::Notify;
+
+pub const PX4_OFFBOARD: u32 = 6 << 16;
+pub const PX4_POSCTL: u32 = 3 << 16;
+pub const PX4_AUTO_LAND: u32 = (4 << 16) | (6 << 24);
+pub const APM_GUIDED: u32 = 4;
+pub const APM_LOITER: u32 = 5;
+pub const APM_LAND: u32 = 9;
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Flavour {
+    Px4,
+    ArduPilot,
+}
+
+#[derive(Debug, Clone)]
+pub struct FakeConfig {
+    pub flavour: Flavour,
+    pub system_id: u8,
+    pub component_id: u8,
+    pub custom_mode: u32,
+    pub armed: bool,
+    /// Sign outgoing frames and verify incoming ones with this key.
+    pub signing_key: Option<[u8; 32]>,
+    pub telemetry_hz: f64,
+    /// Answer DO_SET_MODE by switching (false: ACK DENIED, mode unchanged).
+    pub accept_mode_requests: bool,
+}
+
+impl FakeConfig {
+    pub fn px4() -> Self {
+        Self {
+            flavour: Flavour::Px4,
+            system_id: 1,
+            component_id: 1,
+            custom_mode: PX4_POSCTL,
+            armed: true,
+            signing_key: None,
+            telemetry_hz: 50.0,
+            accept_mode_requests: true,
+        }
+    }
+    pub fn ardupilot() -> Self {
+        Self { flavour: Flavour::ArduPilot, custom_mode: APM_LOITER, ..Self::px4() }
+    }
+    pub fn offboard_mode(&self) -> u32 {
+        match self.flavour {
+            Flavour::Px4 => PX4_OFFBOARD,
+            Flavour::ArduPilot => APM_GUIDED,
+        }
+    }
+    pub fn manual_mode(&self) -> u32 {
+        match self.flavour {
+            Flavour::Px4 => PX4_POSCTL,
+            Flavour::ArduPilot => APM_LOITER,
+        }
+    }
+}
+
+/// One frame the fake received.
+#[derive(Debug, Clone)]
+pub struct Rx {
+    pub at: Instant,
+    pub header: MavHeader,
+    pub msg: MavMessage,
+    pub signed: bool,
+}
+
+/// A mode change, by whom.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ModeChange {
+    pub at: Instant,
+    pub custom_mode: u32,
+    pub by_request: bool,
+}
+
+#[derive(Debug)]
+pub struct State {
+    pub peer: Option<SocketAddr>,
+    pub custom_mode: u32,
+    pub armed: bool,
+    pub heartbeats_on: bool,
+    pub telemetry_on: bool,
+    pub received: Vec<Rx>,
+    pub rejected_signature: usize,
+    pub undecodable: usize,
+    pub mode_changes: Vec<ModeChange>,
+    pub r_ned_m: [f64; 3],
+    pub v_ned_mps: [f64; 3],
+    pub yaw_rad: f64,
+    pub yaw_rate_radps: f64,
+    pub last_setpoint: Option<Instant>,
+}
+
+impl State {
+    pub fn count(&self, pred: impl Fn(&MavMessage) -> bool) -> usize {
+        self.received.iter().filter(|r| pred(&r.msg)).count()
+    }
+    pub fn first(&self, pred: impl Fn(&MavMessage) -> bool) -> Option<&Rx> {
+        self.received.iter().find(|r| pred(&r.msg))
+    }
+}
+
+pub fn is_setpoint(m: &MavMessage) -> bool {
+    matches!(m, MavMessage::SET_POSITION_TARGET_LOCAL_NED(_) | MavMessage::SET_ATTITUDE_TARGET(_))
+}
+
+pub fn is_mode_command(m: &MavMessage) -> bool {
+    matches!(m, MavMessage::COMMAND_LONG(c) if c.command == apm::MavCmd::MAV_CMD_DO_SET_MODE)
+        || matches!(m, MavMessage::SET_MODE(_))
+}
+
+pub fn is_heartbeat(m: &MavMessage) -> bool {
+    matches!(m, MavMessage::HEARTBEAT(_))
+}
+
+struct Inner {
+    cfg: FakeConfig,
+    socket: UdpSocket,
+    state: Mutex<State>,
+    changed: Notify,
+    signing: Option<SigningData>,
+    started: Instant,
+}
+
+/// Handle to a running fake autopilot; dropping it stops its tasks.
+pub struct FakeAutopilot {
+    inner: Arc<Inner>,
+    pub addr: SocketAddr,
+    tasks: Vec<tokio::task::JoinHandle<()>>,
+}
+
+impl Drop for FakeAutopilot {
+    fn drop(&mut self) {
+        for t in &self.tasks {
+            t.abort();
+        }
+    }
+}
+
+impl FakeAutopilot {
+    pub async fn start(cfg: FakeConfig) -> Self {
+        let socket = UdpSocket::bind("127.0.0.1:0").await.expect("bind fake autopilot");
+        let addr = socket.local_addr().unwrap();
+        let signing = cfg.signing_key.map(|k| SigningData::from_config(SigningConfig::new(k, 7, true, false)));
+        let inner = Arc::new(Inner {
+            state: Mutex::new(State {
+                peer: None,
+                custom_mode: cfg.custom_mode,
+                armed: cfg.armed,
+                heartbeats_on: true,
+                telemetry_on: true,
+                received: Vec::new(),
+                rejected_signature: 0,
+                undecodable: 0,
+                mode_changes: Vec::new(),
+                r_ned_m: [0.0, 0.0, -10.0],
+                v_ned_mps: [0.0; 3],
+                yaw_rad: 0.0,
+                yaw_rate_radps: 0.0,
+                last_setpoint: None,
+            }),
+            cfg,
+            socket,
+            changed: Notify::new(),
+            signing,
+            started: Instant::now(),
+        });
+        let tasks = vec![
+            tokio::spawn(receiver(inner.clone())),
+            tokio::spawn(heartbeats(inner.clone())),
+            tokio::spawn(telemetry(inner.clone())),
+        ];
+        Self { inner, addr, tasks }
+    }
+
+    /// The link URL the runtime should use.
+    pub fn url(&self) -> String {
+        format!("udpout:{}", self.addr)
+    }
+
+    pub fn with<T>(&self, f: impl FnOnce(&State) -> T) -> T {
+        f(&self.inner.state.lock().unwrap())
+    }
+
+    /// Waits until `pred` holds (re-checked on every received frame and every 50 ms).
+    pub async fn wait_until(&self, timeout: Duration, what: &str, pred: impl Fn(&State) -> bool) {
+        let deadline = tokio::time::Instant::now() + timeout;
+        loop {
+            let notified = self.inner.changed.notified();
+            if self.with(&pred) {
+                return;
+            }
+            if tokio::time::Instant::now() >= deadline {
+                panic!("timed out after {timeout:?} waiting for: {what}");
+            }
+            let _ = tokio::time::timeout(Duration::from_millis(50), notified).await;
+        }
+    }
+
+    /// The pilot switches the mode (and the heartbeat says so at once).
+    pub async fn pilot_sets_mode(&self, custom_mode: u32) {
+        set_mode(&self.inner, custom_mode, false);
+        send_heartbeat(&self.inner).await;
+    }
+
+    pub fn set_heartbeats(&self, on: bool) {
+        self.inner.state.lock().unwrap().heartbeats_on = on;
+    }
+
+    pub fn set_telemetry(&self, on: bool) {
+        self.inner.state.lock().unwrap().telemetry_on = on;
+    }
+
+    /// Sends raw bytes to the runtime (garbage, hand-made frames).
+    pub async fn send_bytes(&self, bytes: &[u8]) {
+        let peer = self.with(|s| s.peer).expect("no peer yet");
+        self.inner.socket.send_to(bytes, peer).await.unwrap();
+    }
+
+    /// Sends a message with an explicit header, signed or not.
+    pub async fn send_as(&self, header: MavHeader, msg: &MavMessage, signed: bool) {
+        let bytes = encode(&self.inner, header, msg, signed);
+        self.send_bytes(&bytes).await;
+    }
+
+    pub fn header(&self) -> MavHeader {
+        MavHeader { system_id: self.inner.cfg.system_id as u32, component_id: self.inner.cfg.component_id, sequence: 0 }
+    }
+}
+
+fn encode(inner: &Inner, header: MavHeader, msg: &MavMessage, signed: bool) -> Vec<u8> {
+    let mut raw = MAVLinkV2MessageRaw::new();
+    match (&inner.signing, signed) {
+        (Some(s), true) => {
+            raw.serialize_message_for_signing(header, msg);
+            s.sign_message(&mut raw);
+        }
+        _ => raw.serialize_message(header, msg),
+    }
+    raw.raw_bytes().to_vec()
+}
+
+async fn send(inner: &Inner, msg: &MavMessage) {
+    let Some(peer) = inner.state.lock().unwrap().peer else { return };
+    let header = MavHeader { system_id: inner.cfg.system_id as u32, component_id: inner.cfg.component_id, sequence: 0 };
+    let bytes = encode(inner, header, msg, inner.signing.is_some());
+    let _ = inner.socket.send_to(&bytes, peer).await;
+}
+
+fn set_mode(inner: &Inner, custom_mode: u32, by_request: bool) {
+    let mut s = inner.state.lock().unwrap();
+    if s.custom_mode != custom_mode {
+        s.custom_mode = custom_mode;
+        s.mode_changes.push(ModeChange { at: Instant::now(), custom_mode, by_request });
+    }
+    drop(s);
+    inner.changed.notify_waiters();
+}
+
+fn heartbeat_msg(inner: &Inner) -> MavMessage {
+    let s = inner.state.lock().unwrap();
+    let mut base = apm::MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED;
+    if s.armed {
+        base |= apm::MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED;
+    }
+    MavMessage::HEARTBEAT(apm::HEARTBEAT_DATA {
+        custom_mode: s.custom_mode,
+        mavtype: apm::MavType::MAV_TYPE_QUADROTOR,
+        autopilot: match inner.cfg.flavour {
+            Flavour::Px4 => apm::MavAutopilot::MAV_AUTOPILOT_PX4,
+            Flavour::ArduPilot => apm::MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA,
+        },
+        base_mode: base,
+        system_status: apm::MavState::MAV_STATE_ACTIVE,
+        mavlink_version: 3,
+    })
+}
+
+async fn send_heartbeat(inner: &Inner) {
+    let on = inner.state.lock().unwrap().heartbeats_on;
+    if on {
+        send(inner, &heartbeat_msg(inner)).await;
+    }
+}
+
+async fn heartbeats(inner: Arc<Inner>) {
+    let mut tick = tokio::time::interval(Duration::from_secs(1));
+    loop {
+        tick.tick().await;
+        send_heartbeat(&inner).await;
+    }
+}
+
+fn time_boot_ms(inner: &Inner) -> u32 {
+    (inner.started.elapsed().as_millis() as u32).wrapping_add(10_000)
+}
+
+/// Integrates the point mass and sends ATTITUDE + LOCAL_POSITION_NED.
+async fn telemetry(inner: Arc<Inner>) {
+    let dt = 1.0 / inner.cfg.telemetry_hz;
+    let mut tick = tokio::time::interval(Duration::from_secs_f64(dt));
+    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
+    loop {
+        tick.tick().await;
+        let (att, pos, on) = {
+            let mut s = inner.state.lock().unwrap();
+            let flying = is_offboard(&inner.cfg, s.custom_mode);
+            if !flying {
+                s.v_ned_mps = [0.0; 3];
+                s.yaw_rate_radps = 0.0;
+            }
+            for i in 0..3 {
+                s.r_ned_m[i] += s.v_ned_mps[i] * dt;
+            }
+            s.yaw_rad = wrap(s.yaw_rad + s.yaw_rate_radps * dt);
+            let t = time_boot_ms(&inner);
+            let att = MavMessage::ATTITUDE(apm::ATTITUDE_DATA {
+                time_boot_ms: t,
+                roll: 0.0,
+                pitch: 0.0,
+                yaw: s.yaw_rad as f32,
+                rollspeed: 0.0,
+                pitchspeed: 0.0,
+                yawspeed: s.yaw_rate_radps as f32,
+            });
+            let pos = MavMessage::LOCAL_POSITION_NED(apm::LOCAL_POSITION_NED_DATA {
+                time_boot_ms: t,
+                x: s.r_ned_m[0] as f32,
+                y: s.r_ned_m[1] as f32,
+                z: s.r_ned_m[2] as f32,
+                vx: s.v_ned_mps[0] as f32,
+                vy: s.v_ned_mps[1] as f32,
+                vz: s.v_ned_mps[2] as f32,
+            });
+            (att, pos, s.telemetry_on)
+        };
+        if on {
+            send(&inner, &att).await;
+            send(&inner, &pos).await;
+        }
+    }
+}
+
+fn wrap(a: f64) -> f64 {
+    (a + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI
+}
+
+pub fn is_offboard(cfg: &FakeConfig, custom_mode: u32) -> bool {
+    match cfg.flavour {
+        Flavour::Px4 => (custom_mode >> 16) & 0xFF == 6,
+        Flavour::ArduPilot => custom_mode == APM_GUIDED,
+    }
+}
+
+async fn receiver(inner: Arc<Inner>) {
+    let mut buf = vec![0u8; 2048];
+    loop {
+        let Ok((n, from)) = inner.socket.recv_from(&mut buf).await else { continue };
+        let first_peer = {
+            let mut s = inner.state.lock().unwrap();
+            let first = s.peer.is_none();
+            s.peer = Some(from);
+            first
+        };
+        if first_peer {
+            send_heartbeat(&inner).await;
+        }
+        let mut reader = mavlink::MavlinkReader::new(&buf[..n]);
+        while let Ok(raw) = reader.read_raw_message::<MavMessage>(MavlinkVersion::V2) {
+            let MAVLinkMessageRaw::V2(v2) = raw else { continue };
+            handle_frame(&inner, &v2).await;
+        }
+        inner.changed.notify_waiters();
+    }
+}
+
+async fn handle_frame(inner: &Inner, raw: &MAVLinkV2MessageRaw) {
+    let signed = raw.incompatibility_flags() & 0x01 != 0;
+    if let Some(s) = &inner.signing {
+        if !s.verify_signature(raw) {
+            inner.state.lock().unwrap().rejected_signature += 1;
+            return;
+        }
+    }
+    let Ok(msg) = MavMessage::parse(MavlinkVersion::V2, raw.message_id(), raw.payload()) else {
+        inner.state.lock().unwrap().undecodable += 1;
+        return;
+    };
+    let header = MavHeader { system_id: raw.system_id(), component_id: raw.component_id(), sequence: raw.sequence() };
+    let reply = {
+        let mut s = inner.state.lock().unwrap();
+        s.received.push(Rx { at: Instant::now(), header, msg: msg.clone(), signed });
+        respond(inner, &mut s, &msg)
+    };
+    if let Some((ack, mode)) = reply {
+        send(inner, &ack).await;
+        if let Some(m) = mode {
+            set_mode(inner, m, true);
+            send_heartbeat(inner).await;
+        }
+    }
+}
+
+/// Applies a setpoint or answers a command: `(ack, new mode)`.
+fn respond(inner: &Inner, s: &mut State, msg: &MavMessage) -> Option<(MavMessage, Option<u32>)> {
+    let cfg = &inner.cfg;
+    match msg {
+        MavMessage::SET_POSITION_TARGET_LOCAL_NED(p) if p.target_system == cfg.system_id => {
+            s.last_setpoint = Some(Instant::now());
+            if is_offboard(cfg, s.custom_mode) {
+                s.v_ned_mps = [p.vx as f64, p.vy as f64, p.vz as f64];
+                s.yaw_rate_radps = p.yaw_rate as f64;
+            }
+            None
+        }
+        MavMessage::SET_ATTITUDE_TARGET(a) if a.target_system == cfg.system_id => {
+            s.last_setpoint = Some(Instant::now());
+            if is_offboard(cfg, s.custom_mode) {
+                s.yaw_rate_radps = a.body_yaw_rate as f64;
+            }
+            None
+        }
+        MavMessage::COMMAND_LONG(c) if c.target_system == cfg.system_id => {
+            let (result, mode) = match c.command {
+                apm::MavCmd::MAV_CMD_DO_SET_MODE => mode_request(cfg, s, c),
+                apm::MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL => (apm::MavResult::MAV_RESULT_ACCEPTED, None),
+                _ => (apm::MavResult::MAV_RESULT_UNSUPPORTED, None),
+            };
+            let ack = MavMessage::COMMAND_ACK(apm::COMMAND_ACK_DATA { command: c.command, result });
+            Some((ack, mode))
+        }
+        _ => None,
+    }
+}
+
+fn mode_request(cfg: &FakeConfig, s: &State, c: &apm::COMMAND_LONG_DATA) -> (apm::MavResult, Option<u32>) {
+    if !cfg.accept_mode_requests || c.param1 != 1.0 {
+        return (apm::MavResult::MAV_RESULT_DENIED, None);
+    }
+    let mode = match cfg.flavour {
+        Flavour::Px4 => ((c.param2 as u32) << 16) | ((c.param3 as u32) << 24),
+        Flavour::ArduPilot => c.param2 as u32,
+    };
+    // PX4 refuses offboard without a setpoint stream (offboardCheck.cpp, COM_OF_LOSS_T).
+    let stream_live = s.last_setpoint.is_some_and(|t| t.elapsed() < Duration::from_millis(500));
+    if cfg.flavour == Flavour::Px4 && is_offboard(cfg, mode) && !stream_live {
+        return (apm::MavResult::MAV_RESULT_DENIED, None);
+    }
+    (apm::MavResult::MAV_RESULT_ACCEPTED, Some(mode))
+}
