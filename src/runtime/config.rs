@@ -15,6 +15,7 @@ use crate::camera::Intrinsics;
 use crate::config::{parse_toml, ConfigError, Validate};
 use crate::controller::body_rate::BodyRateConfig;
 use crate::controller::{ControllerConfig, EnvelopeConfig};
+use crate::estimator::EstimatorConfig;
 use crate::geometry::CameraMount;
 
 use super::supervisor::{EngageMode, LostAction, SupervisorConfig};
@@ -26,7 +27,7 @@ pub struct RunConfig {
     pub link: LinkConfig,
     pub autopilot: AutopilotConfig,
     pub camera: CameraConfig,
-    pub estimator: toml::Table,
+    pub estimator: EstimatorConfig,
     pub controller: ControllerConfig,
     pub envelope: EnvelopeConfig,
     pub body_rate: BodyRateConfig,
@@ -41,6 +42,7 @@ impl Validate for RunConfig {
         self.link.validate("link")?;
         self.autopilot.validate("autopilot")?;
         self.camera.validate("camera")?;
+        self.estimator.validate("estimator")?;
         self.controller.validate("controller")?;
         self.envelope.validate("envelope")?;
         self.body_rate.validate("body_rate")?;

@@ -6,4 +6,10 @@
 //! `controller`), or command the vehicle outside the supervisor's rules.
 
 pub mod config;
+pub mod live;
+mod record;
 pub mod supervisor;
+mod transport;
+
+pub use config::RunConfig;
+pub use live::{run, start, RunError, RunHandle, Summary};
