@@ -197,6 +197,8 @@ struct Live {
     last_command_s: Option<f64>,
     summary: Summary,
     frames: Vec<RawFrame>,
+    /// A box triggered a setpoint during this loop turn (the tick is re-phased).
+    box_setpoint_sent: bool,
 }
 
 impl Live {
@@ -254,6 +256,7 @@ impl Live {
             last_command_s: None,
             summary: Summary::default(),
             frames: Vec::with_capacity(16),
+            box_setpoint_sent: false,
             cfg,
         })
     }
@@ -291,9 +294,7 @@ impl Live {
                     let at = Instant::now();
                     if let Ok(n) = r {
                         let bytes = det_buf[..n].to_vec();
-                        if self.on_detection_datagram(at, &bytes).await? {
-                            tick.reset();
-                        }
+                        self.on_detection_datagram(at, &bytes).await?;
                     }
                 }
                 _ = tick.tick() => {
@@ -303,6 +304,11 @@ impl Live {
                     self.send_heartbeat().await?;
                     self.recorder.maybe_flush(self.clock.now_s()).ok();
                 }
+            }
+            if std::mem::take(&mut self.box_setpoint_sent) {
+                // Boxes drive the stream while they come; the tick takes over 1.5 periods
+                // after the last one (so it does not race the next box).
+                tick.reset_after(period.mul_f64(1.5));
             }
         }
         let now = self.clock.now_s();
@@ -438,6 +444,7 @@ impl Live {
         let now = self.clock.now_s();
         let actions = self.sup.handle(now, Event::Detection);
         let sent = actions.iter().any(|a| matches!(a, Action::SendSetpoint(_)));
+        self.box_setpoint_sent |= sent;
         self.perform(now, actions, Some(at)).await?;
         Ok(sent)
     }

@@ -289,6 +289,7 @@ pub struct Supervisor {
     lost_since_s: Option<f64>,
     lost_progress: LostProgress,
     last_setpoint_s: Option<f64>,
+    last_box_setpoint_s: Option<f64>,
 }
 
 impl Supervisor {
@@ -305,6 +306,7 @@ impl Supervisor {
             lost_since_s: None,
             lost_progress: LostProgress::Pending,
             last_setpoint_s: None,
+            last_box_setpoint_s: None,
         }
     }
 
@@ -431,10 +433,11 @@ impl Supervisor {
         self.set_phase(Phase::Tracking, out);
         self.lost_since_s = None;
         self.lost_progress = LostProgress::Pending;
-        // Act on the box now, unless a setpoint just went out (keeps the stream near the
-        // control rate when boxes and ticks interleave).
-        let recent = self.last_setpoint_s.is_some_and(|t| now_s - t < 0.5 * self.cfg.control_period_s);
+        // Act on the box now, unless a box already did within half a period (a detector
+        // faster than the control rate is thinned to at most twice the control rate).
+        let recent = self.last_box_setpoint_s.is_some_and(|t| now_s - t < 0.5 * self.cfg.control_period_s);
         if self.commanding() && !recent {
+            self.last_box_setpoint_s = Some(now_s);
             self.send(now_s, Command::Track, out);
         }
     }
@@ -446,7 +449,9 @@ impl Supervisor {
         self.update_target_phase(now_s, out);
         self.progress_engagement(now_s, out);
         self.progress_lost_action(now_s, out);
-        if self.commanding() {
+        // A tick right after a box's setpoint adds nothing.
+        let recent = self.last_setpoint_s.is_some_and(|t| now_s - t < 0.5 * self.cfg.control_period_s);
+        if self.commanding() && !recent {
             let cmd = match self.phase {
                 Phase::Tracking | Phase::Coasting => Command::Track,
                 _ => Command::Hold,
@@ -679,21 +684,26 @@ mod tests {
     }
 
     #[test]
-    fn boxes_and_ticks_together_keep_the_control_rate() {
+    fn boxes_send_at_once_and_ticks_right_after_them_are_silent() {
         let mut r = engaged_manual(LostAction::Hold);
-        let t0 = r.t;
-        // A box arrives just before every tick: the box's setpoint goes out, the tick's is
-        // suppressed as too soon... except the tick does not check: it is the driver's
-        // interval reset that avoids doubles. Here both fire, so the box path must be the
-        // one that yields.
-        for _ in 0..50 {
+        // A tick 1 ms before every box: the box still sends (it is new information)...
+        for _ in 0..10 {
             r.t += DT;
             r.ev(Event::Tick);
             r.t += 0.001;
-            r.ev(Event::Detection); // 1 ms after a tick setpoint: suppressed
-            r.t -= 0.001;
+            assert!(r.ev(Event::Detection).contains(&Action::SendSetpoint(Command::Track)));
+            // ...and a tick 1 ms after a box's setpoint sends nothing.
+            r.t += 0.001;
+            assert!(!r.ev(Event::Tick).iter().any(|a| matches!(a, Action::SendSetpoint(_))));
+            r.t -= 0.002;
         }
-        assert_eq!(r.setpoints_since(t0), 50);
+        // A detector at 4× the control rate is thinned to 2×.
+        let t0 = r.t;
+        for _ in 0..40 {
+            r.t += DT / 4.0;
+            r.ev(Event::Detection);
+        }
+        assert_eq!(r.setpoints_since(t0), 20);
         assert_eq!(r.sup.phase(), Phase::Tracking);
     }
 

@@ -467,3 +467,66 @@ fn mode_request(cfg: &FakeConfig, s: &State, c: &apm::COMMAND_LONG_DATA) -> (apm
     }
     (apm::MavResult::MAV_RESULT_ACCEPTED, Some(mode))
 }
+
+// ---- helpers shared by the run tests ---------------------------------------------------
+
+use boxtrack::runtime::config::RunConfig;
+use boxtrack::runtime::supervisor::EngageMode;
+
+/// A run configuration pointed at `fake`, with the detection port on 127.0.0.1:0 and
+/// short timeouts so that the tests do not wait long.
+pub fn config_for(fake: &FakeAutopilot, engage: EngageMode) -> RunConfig {
+    let mut c = RunConfig::default();
+    c.link.url = fake.url();
+    c.detection.bind = "127.0.0.1:0".into();
+    c.runtime.engage = engage;
+    c.runtime.link_timeout_s = 1.5;
+    c.runtime.mode_confirm_s = 1.5;
+    c
+}
+
+/// A JSON detection of a car 5.5 m straight ahead of a level, forward camera (the paper's
+/// geometry), captured now.
+pub fn car_ahead_datagram() -> Vec<u8> {
+    let t = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap().as_secs_f64();
+    format!(
+        r#"{{"t": {t:.6}, "w": 640, "h": 480, "detections": [{{"x0": 161.0, "y0": 188.5, "x1": 480.0, "y1": 292.5, "score": 0.9, "class": "car", "id": 1}}]}}"#
+    )
+    .into_bytes()
+}
+
+/// Sends `car_ahead_datagram` at `hz` to `to` until dropped.
+pub struct DetectionSender {
+    task: tokio::task::JoinHandle<()>,
+}
+
+impl DetectionSender {
+    pub async fn start(to: SocketAddr, hz: f64) -> Self {
+        let socket = UdpSocket::bind("127.0.0.1:0").await.unwrap();
+        let task = tokio::spawn(async move {
+            let mut tick = tokio::time::interval(Duration::from_secs_f64(1.0 / hz));
+            loop {
+                tick.tick().await;
+                let _ = socket.send_to(&car_ahead_datagram(), to).await;
+            }
+        });
+        Self { task }
+    }
+}
+
+impl Drop for DetectionSender {
+    fn drop(&mut self) {
+        self.task.abort();
+    }
+}
+
+/// The STATUSTEXTs received, in order.
+pub fn statustexts(s: &State) -> Vec<String> {
+    s.received
+        .iter()
+        .filter_map(|r| match &r.msg {
+            MavMessage::STATUSTEXT(t) => Some(t.text.to_str().unwrap_or("").to_owned()),
+            _ => None,
+        })
+        .collect()
+}
