@@ -28,7 +28,9 @@ use super::config::{CommandMode, DetectionSource, RunConfig};
 use super::record::Recorder;
 use super::supervisor::{Action, Command, Engagement, Event, ModeGoal, Phase, Status, Supervisor, VehicleMode};
 use super::transport::{Transport, TransportError};
-use crate::camera::BoxPx;
+use crate::detection::select::{Selector, SelectorConfig};
+use crate::detection::{DetectionConfig as IoDetectionConfig, Frame as DetFrame, Validator};
+use crate::tlog::records::{FusionCode, Recorder as RecordEncoder};
 use crate::config::ConfigError;
 use crate::controller::body_rate::{BodyRateLoop, ThrustSemantics};
 use crate::controller::{Envelope, Ibvs, Setpoint};
@@ -192,6 +194,8 @@ struct Live {
     envelope: Envelope,
     body_rate: BodyRateLoop,
     validator: Validator,
+    selector: Selector,
+    encoder: RecordEncoder,
     peer: Option<Peer>,
     sequence: u8,
     last_command_s: Option<f64>,
@@ -235,7 +239,8 @@ impl Live {
             FlavourChoice::Px4 => Some(Autopilot::Px4),
             FlavourChoice::Ardupilot => Some(Autopilot::ArduPilot),
         };
-        let validator = Validator::new(&cfg);
+        let validator = Validator::new(io_detection_config(&cfg), &cfg.camera.intrinsics);
+        let selector = Selector::new(SelectorConfig { classes: cfg.detection.classes.clone(), ..Default::default() });
         Ok(Live {
             sup: Supervisor::new(cfg.runtime.supervisor()),
             tracker: VehicleTracker::new(VehicleConfig::default()).with_autopilot_override(override_flavour),
@@ -251,6 +256,8 @@ impl Live {
             envelope,
             body_rate,
             validator,
+            selector,
+            encoder: RecordEncoder::new(crate::tlog::unix_now_us()),
             peer: None,
             sequence: 0,
             last_command_s: None,
@@ -319,6 +326,7 @@ impl Live {
         let ps = self.link.parser_stats();
         self.summary.link_garbage_bytes = ps.garbage_bytes;
         self.summary.link_crc_errors = ps.crc_errors;
+        self.summary.detection_dropped = self.validator.counters().total_frames_dropped();
         self.summary.final_phase = Some(self.sup.phase());
         self.summary.final_engagement = Some(self.sup.engagement());
         tracing::info!(summary = ?SummaryLine(&self.summary), "boxtrack run stopped");
@@ -367,7 +375,7 @@ impl Live {
             && (self.cfg.detection.camera_component == 0 || f.component_id() == self.cfg.detection.camera_component);
         match &msg {
             MavMessage::CAMERA_TRACKING_IMAGE_STATUS(s) if camera_ok => {
-                let frame = self.validator.tracking_status(s, t);
+                let frame = self.validator.tracking_status(s, t).ok();
                 self.on_detection_frame(at, frame).await?;
             }
             _ => self.summary.rejected_foreign += 1,
@@ -408,7 +416,7 @@ impl Live {
     async fn on_detection_datagram(&mut self, at: Instant, bytes: &[u8]) -> Result<bool, RunError> {
         self.summary.detection_datagrams += 1;
         let t = self.clock.unix_s(at);
-        let frame = self.validator.datagram(bytes, t);
+        let frame = self.validator.datagram(bytes, t).ok();
         self.on_detection_frame(at, frame).await
     }
 
@@ -417,24 +425,51 @@ impl Live {
             self.summary.detection_dropped += 1;
             return Ok(false);
         };
-        let Some(bbox) = frame.bbox else { return Ok(false) };
-        let Some(pose) = self.tracker.state_at(frame.t_capture_unix_s) else {
-            self.summary.detection_no_pose += 1;
+        let t = frame.t_capture_unix_s;
+        let pose = self.tracker.state_at(t);
+        let selected = match (&pose, frame.boxes.is_empty()) {
+            (Some(pose), false) => {
+                let est = &self.estimator;
+                if est.estimate().is_some() {
+                    self.selector.select_gated(&frame, |b| est.box_nis(t, pose, b))
+                } else {
+                    self.selector.select_initial(&frame)
+                }
+            }
+            _ => None,
+        };
+        let (w, h) = self.validator.image_size();
+        for m in self.encoder.detection(&frame, selected.map(|s| s.index), w, h) {
+            self.record_only(&m);
+        }
+        let Some(sel) = selected else {
+            if pose.is_none() && !frame.boxes.is_empty() {
+                self.summary.detection_no_pose += 1;
+            }
             return Ok(false);
         };
-        let fused = match self.estimator.step(frame.t_capture_unix_s, &pose, Some(&bbox)) {
+        let pose = pose.expect("selected implies a pose");
+        let bbox = frame.boxes[sel.index].bbox;
+        let (fused, code, nis) = match self.estimator.step(t, &pose, Some(&bbox)) {
             Ok(r) => match r.fusion {
-                Fusion::Fused { .. } | Fusion::Initialised { .. } => true,
+                Fusion::Fused { nis } => (true, FusionCode::Fused, Some(nis)),
+                Fusion::Initialised { .. } => (true, FusionCode::Initialised, None),
+                Fusion::BoxRejected { nis } => (false, FusionCode::RejectedNis, Some(nis)),
                 Fusion::Reset { .. } => {
                     let now = self.clock.now_s();
                     let actions = self.sup.handle(now, Event::EstimatorLost);
                     self.perform(now, actions, None).await?;
-                    false
+                    (false, FusionCode::Reset, None)
                 }
-                _ => false,
+                _ => (false, FusionCode::Predicted, None),
             },
-            Err(_) => false,
+            Err(_) => (false, FusionCode::Predicted, None),
         };
+        if let Some(est) = self.estimator.estimate() {
+            for m in self.encoder.estimate((t * 1e6) as u64, &est, nis, code) {
+                self.record_only(&m);
+            }
+        }
         if !fused {
             self.summary.boxes_rejected += 1;
             return Ok(false);
@@ -473,6 +508,7 @@ impl Live {
                 Action::Status(s) => self.status(s).await?,
                 Action::ResetEstimator => {
                     self.estimator.reset();
+                    self.selector.reset();
                     self.shadow = None;
                     self.body_rate.reset();
                 }
@@ -666,6 +702,18 @@ impl Live {
     }
 }
 
+/// io's detection settings from the `[detection]` section.
+fn io_detection_config(cfg: &RunConfig) -> IoDetectionConfig {
+    let addr: Option<SocketAddr> = cfg.detection.bind.parse().ok();
+    IoDetectionConfig {
+        host: addr.map_or_else(|| "127.0.0.1".into(), |a| a.ip().to_string()),
+        port: addr.map_or(0, |a| a.port()),
+        max_age_s: cfg.detection.stale_s,
+        classes: cfg.detection.classes.clone(),
+        ..Default::default()
+    }
+}
+
 async fn recv_detection(socket: &Option<UdpSocket>, buf: &mut [u8]) -> std::io::Result<usize> {
     match socket {
         Some(s) => s.recv(buf).await,
@@ -709,60 +757,6 @@ impl std::fmt::Debug for SummaryLine<'_> {
             s.boxes_rejected,
             s.latency_quantile_us(0.99)
         )
-    }
-}
-
-/// What the loop needs of a detection: the capture time and the chosen box.
-#[derive(Debug, Clone, Copy)]
-struct DetFrame {
-    t_capture_unix_s: f64,
-    bbox: Option<BoxPx>,
-}
-
-/// Stand-in for `detection::Validator` until it lands: parses the documented datagram.
-struct Validator {
-    width: f64,
-    height: f64,
-    classes: Vec<String>,
-    stale_s: f64,
-}
-
-impl Validator {
-    fn new(cfg: &RunConfig) -> Self {
-        Self {
-            width: cfg.camera.intrinsics.width_px as f64,
-            height: cfg.camera.intrinsics.height_px as f64,
-            classes: cfg.detection.classes.clone(),
-            stale_s: cfg.detection.stale_s,
-        }
-    }
-
-    fn datagram(&mut self, bytes: &[u8], now: f64) -> Option<DetFrame> {
-        let v: serde_json::Value = serde_json::from_slice(bytes).ok()?;
-        let t = v.get("t").and_then(|t| t.as_f64()).unwrap_or(now);
-        if !t.is_finite() || now - t > self.stale_s {
-            return None;
-        }
-        let dets = v.get("detections")?.as_array()?;
-        let bbox = dets.iter().find_map(|d| {
-            let class_ok = self.classes.is_empty()
-                || d.get("class").and_then(|c| c.as_str()).is_some_and(|c| self.classes.iter().any(|k| k == c));
-            let num = |k: &str| d.get(k).and_then(|x| x.as_f64());
-            let b = BoxPx { x0: num("x0")?, y0: num("y0")?, x1: num("x1")?, y1: num("y1")? };
-            (class_ok && b.is_well_formed()).then_some(b)?.clipped(self.width, self.height)
-        });
-        Some(DetFrame { t_capture_unix_s: t, bbox })
-    }
-
-    fn tracking_status(&mut self, s: &apm::CAMERA_TRACKING_IMAGE_STATUS_DATA, now: f64) -> Option<DetFrame> {
-        let b = BoxPx {
-            x0: s.rec_top_x as f64 * self.width,
-            y0: s.rec_top_y as f64 * self.height,
-            x1: s.rec_bottom_x as f64 * self.width,
-            y1: s.rec_bottom_y as f64 * self.height,
-        };
-        let bbox = b.is_well_formed().then_some(b).and_then(|b| b.clipped(self.width, self.height));
-        Some(DetFrame { t_capture_unix_s: now, bbox })
     }
 }
 
