@@ -201,8 +201,6 @@ struct Live {
     last_command_s: Option<f64>,
     summary: Summary,
     frames: Vec<RawFrame>,
-    /// A box triggered a setpoint during this loop turn (the tick is re-phased).
-    box_setpoint_sent: bool,
 }
 
 impl Live {
@@ -263,7 +261,6 @@ impl Live {
             last_command_s: None,
             summary: Summary::default(),
             frames: Vec::with_capacity(16),
-            box_setpoint_sent: false,
             cfg,
         })
     }
@@ -311,11 +308,6 @@ impl Live {
                     self.send_heartbeat().await?;
                     self.recorder.maybe_flush(self.clock.now_s()).ok();
                 }
-            }
-            if std::mem::take(&mut self.box_setpoint_sent) {
-                // Boxes drive the stream while they come; the tick takes over 1.5 periods
-                // after the last one (so it does not race the next box).
-                tick.reset_after(period.mul_f64(1.5));
             }
         }
         let now = self.clock.now_s();
@@ -479,7 +471,6 @@ impl Live {
         let now = self.clock.now_s();
         let actions = self.sup.handle(now, Event::Detection);
         let sent = actions.iter().any(|a| matches!(a, Action::SendSetpoint(_)));
-        self.box_setpoint_sent |= sent;
         self.perform(now, actions, Some(at)).await?;
         Ok(sent)
     }

@@ -449,9 +449,12 @@ impl Supervisor {
         self.update_target_phase(now_s, out);
         self.progress_engagement(now_s, out);
         self.progress_lost_action(now_s, out);
-        // A tick right after a box's setpoint adds nothing.
-        let recent = self.last_setpoint_s.is_some_and(|t| now_s - t < 0.5 * self.cfg.control_period_s);
-        if self.commanding() && !recent {
+        // While boxes drive the stream (one within the last 1.25 periods) the tick only keeps
+        // house; it sends when they pause, and never right after another setpoint.
+        let period = self.cfg.control_period_s;
+        let boxes_driving = self.last_box_setpoint_s.is_some_and(|t| now_s - t < 1.25 * period);
+        let recent = self.last_setpoint_s.is_some_and(|t| now_s - t < 0.5 * period);
+        if self.commanding() && !recent && !boxes_driving {
             let cmd = match self.phase {
                 Phase::Tracking | Phase::Coasting => Command::Track,
                 _ => Command::Hold,
@@ -489,6 +492,8 @@ impl Supervisor {
     }
 
     fn enter_lost(&mut self, now_s: f64, out: &mut Actions) {
+        // The boxes no longer drive the stream: the tick's hold takes over at once.
+        self.last_box_setpoint_s = None;
         self.set_phase(Phase::Lost, out);
         self.restart_lost_episode(now_s);
         out.push(Action::ResetEstimator);
@@ -697,6 +702,9 @@ mod tests {
             assert!(!r.ev(Event::Tick).iter().any(|a| matches!(a, Action::SendSetpoint(_))));
             r.t -= 0.002;
         }
+        // When the boxes pause, the tick streams again.
+        r.t += 1.3 * DT;
+        assert!(r.ev(Event::Tick).contains(&Action::SendSetpoint(Command::Track)));
         // A detector at 4× the control rate is thinned to 2×.
         let t0 = r.t;
         for _ in 0..40 {
