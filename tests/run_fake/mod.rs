@@ -123,6 +123,7 @@ pub fn is_setpoint(m: &MavMessage) -> bool {
     matches!(m, MavMessage::SET_POSITION_TARGET_LOCAL_NED(_) | MavMessage::SET_ATTITUDE_TARGET(_))
 }
 
+#[allow(deprecated)]
 pub fn is_mode_command(m: &MavMessage) -> bool {
     matches!(m, MavMessage::COMMAND_LONG(c) if c.command == apm::MavCmd::MAV_CMD_DO_SET_MODE)
         || matches!(m, MavMessage::SET_MODE(_))
