@@ -29,6 +29,7 @@ pub mod adaptive_q;
 pub mod config;
 pub mod synthetic;
 pub mod target;
+pub mod trace;
 pub mod tracker;
 pub mod ukf;
 

@@ -234,6 +234,27 @@ pub fn stream(cfg: &SyntheticConfig, intrinsics: &Intrinsics, mount: &CameraMoun
     out
 }
 
+/// Steps run before timing in the benches, so that a window of 1500 is full and adaptive Q
+/// is active in every timed step.
+pub const BENCH_WARMUP_STEPS: usize = 2000;
+
+/// The benches' stream: the paper's geometry with a box in every frame (each step is a
+/// predict, a full six-row update and an adaptive-Q sample), with tilt so the level
+/// mapping runs.
+pub fn bench_stream(steps: usize, intrinsics: &Intrinsics, mount: &CameraMount) -> Vec<Sample> {
+    let cfg = SyntheticConfig { steps, dropout_prob: 0.0, ..SyntheticConfig::default() };
+    stream(&cfg, intrinsics, mount)
+}
+
+/// The benches' estimator configuration: the paper's defaults, with adaptive Q on or off
+/// and a window of `window_n`.
+pub fn bench_config(adaptive_q: bool, window_n: usize) -> super::EstimatorConfig {
+    let mut cfg = super::EstimatorConfig::default();
+    cfg.adaptive_q.enabled = adaptive_q;
+    cfg.adaptive_q.window_n = window_n;
+    cfg
+}
+
 /// The bounding box of points projected into a camera (`None` if any is behind it).
 pub fn project_box(
     intrinsics: &Intrinsics,
