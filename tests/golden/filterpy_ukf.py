@@ -106,31 +106,33 @@ def floats(tokens):
     return np.array([float(t) for t in tokens])
 
 
-def main(path_in, path_out):
-    lines = [l.split() for l in open(path_in) if l.strip() and not l.startswith("#")]
-    rec = {l[0]: floats(l[1:]) for l in lines if l[0] != "step"}
-    steps = [floats(l[1:]) for l in lines if l[0] == "step"]
-    p = rec["params"]
-    alpha, beta, kappa = p[0:3]
-    model = Model(p)
-    gate, adaptive, window_n, floor_rel, ceil_rel, ref_dt = p[10], int(p[11]), int(p[12]), p[13], p[14], p[15]
-    q0 = rec["q0"]
-    r_rc = np.diag(rec["rrc"])
+class Replay:
+    """filterpy on a trace, one step at a time."""
 
-    points = MerweScaledSigmaPoints(9, alpha=alpha, beta=beta, kappa=kappa)
-    ukf = UnscentedKalmanFilter(dim_x=9, dim_z=6, dt=0.02, hx=model.h6, fx=fx, points=points)
-    ukf.x = rec["x0"].copy()
-    ukf.P = rec["P0"].reshape(9, 9).copy()
-    window = deque(maxlen=window_n)
+    def __init__(self, rec, gate=True):
+        p = rec["params"]
+        alpha, beta, kappa = p[0:3]
+        self.model = Model(p)
+        self.gate, self.adaptive, self.window_n = p[10], int(p[11]), int(p[12])
+        self.floor_rel, self.ceil_rel, self.ref_dt = p[13], p[14], p[15]
+        self.use_gate = gate
+        self.q0 = rec["q0"]
+        self.r_rc = np.diag(rec["rrc"])
+        points = MerweScaledSigmaPoints(9, alpha=alpha, beta=beta, kappa=kappa)
+        self.ukf = UnscentedKalmanFilter(dim_x=9, dim_z=6, dt=0.02, hx=self.model.h6, fx=fx, points=points)
+        self.ukf.x = rec["x0"].copy()
+        self.ukf.P = rec["P0"].reshape(9, 9).copy()
+        self.window = deque(maxlen=self.window_n)
 
-    def q_now():
-        if not adaptive or len(window) < window_n:
-            return q0.copy()
-        est = np.abs(np.mean(np.array(window), axis=0))
-        return np.clip(est, floor_rel * q0, ceil_rel * q0)
+    def q_now(self):
+        if not self.adaptive or len(self.window) < self.window_n:
+            return self.q0.copy()
+        est = np.abs(np.mean(np.array(self.window), axis=0))
+        return np.clip(est, self.floor_rel * self.q0, self.ceil_rel * self.q0)
 
-    out = []
-    for s in steps:
+    def step(self, s):
+        """One step; returns (q used, fusion code, nis)."""
+        ukf, model = self.ukf, self.model
         dt = s[0]
         R0 = s[1:10].reshape(3, 3)
         w = s[10:13]
@@ -141,29 +143,47 @@ def main(path_in, path_out):
         z_box = s[29:29 + nbox]
         r_box = s[29 + nbox:29 + 2 * nbox]
 
-        q = q_now()
-        ukf.Q = np.diag(q * (dt / ref_dt))
+        q = self.q_now()
+        ukf.Q = np.diag(q * (dt / self.ref_dt))
         ukf.predict(dt=dt, fx=fx, st=stages(dt, R0, w, vc), w=w)
-        spread = ukf.P - ukf.Q
-        prior_diag = np.diag(ukf.P).copy()
+        spread_diag = np.diag(ukf.P - ukf.Q)
+        self.prior_diag = np.diag(ukf.P).copy()
 
         fusion, nis = 0, float("nan")
         if nbox == 3:
-            R6 = np.diag(np.concatenate([r_box, np.diag(r_rc)]))
-            sig_h = np.array([model.h6(x, R1) for x in ukf.sigmas_f])
-            zp, S = unscented_transform(sig_h, ukf.Wm, ukf.Wc, R6)
-            y = z_box - zp[:3]
-            nis = float(y @ np.linalg.solve(S[:3, :3], y))
-            fusion = 1 if nis <= gate else 2
+            R6 = np.diag(np.concatenate([r_box, np.diag(self.r_rc)]))
+            fusion = 1
+            if self.use_gate:
+                sig_h = np.array([model.h6(x, R1) for x in ukf.sigmas_f])
+                zp, S = unscented_transform(sig_h, ukf.Wm, ukf.Wc, R6)
+                y = z_box - zp[:3]
+                nis = float(y @ np.linalg.solve(S[:3, :3], y))
+                fusion = 1 if nis <= self.gate else 2
         if fusion == 1:
             ukf.update(np.concatenate([z_box, rc]), R=R6, hx=model.h6, R1=R1)
             dx = ukf.K @ ukf.y
-            if adaptive:
-                window.append((np.diag(ukf.P) + dx * dx - np.diag(spread)) * (ref_dt / dt))
+            if self.adaptive:
+                self.window.append((np.diag(ukf.P) + dx * dx - spread_diag) * (self.ref_dt / dt))
         else:
-            ukf.update(rc, R=r_rc, hx=model.rc, R1=R1)
-        out.append(" ".join(repr(float(v)) for v in [*ukf.x, *ukf.P.ravel(), *q, fusion, nis, *prior_diag]))
+            ukf.update(rc, R=self.r_rc, hx=model.rc, R1=R1)
+        return q, fusion, nis
 
+
+def read_trace(path):
+    lines = [l.split() for l in open(path) if l.strip() and not l.startswith("#")]
+    rec = {l[0]: floats(l[1:]) for l in lines if l[0] != "step"}
+    steps = [floats(l[1:]) for l in lines if l[0] == "step"]
+    return rec, steps
+
+
+def main(path_in, path_out):
+    rec, steps = read_trace(path_in)
+    r = Replay(rec)
+    out = []
+    for s in steps:
+        q, fusion, nis = r.step(s)
+        u = r.ukf
+        out.append(" ".join(repr(float(v)) for v in [*u.x, *u.P.ravel(), *q, fusion, nis, *r.prior_diag]))
     with open(path_out, "w") as f:
         f.write("\n".join(out) + "\n")
 
