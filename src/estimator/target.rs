@@ -23,7 +23,7 @@ pub const MAX_SUBSTEP_S: f64 = 0.05;
 /// Upper bound on sub-steps (the rotations are precomputed into a fixed array). Intervals
 /// longer than `MAX_SUBSTEPS × MAX_SUBSTEP_S` use longer sub-steps (the estimator's
 /// `max_dt_s` keeps them out in practice).
-pub const MAX_SUBSTEPS: usize = 16;
+pub const MAX_SUBSTEPS: usize = 10;
 
 /// The camera's motion over one predict interval.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -43,27 +43,36 @@ impl CameraMotion {
     }
 }
 
-/// Time derivative of the state (paper eq. `dynamic`; DESIGN.md "Estimator"), with the
-/// target and camera velocities already in `e` axes.
-pub fn state_derivative(x: &StateVector, vq_e: &Vector3<f64>, vc_e: &Vector3<f64>, w_e: &Vector3<f64>) -> StateVector {
-    let (x1, x2, x3) = (x[X1], x[X2], x[X3]);
+/// Time derivative of the image features `[x1, x2, x3]` (paper eq. `dynamic`, DESIGN.md
+/// "Estimator"), with the target and camera velocities in `e` axes.
+pub fn feature_derivative(f: &Vector3<f64>, vq_e: &Vector3<f64>, vc_e: &Vector3<f64>, w_e: &Vector3<f64>) -> Vector3<f64> {
+    let (x1, x2, x3) = (f.x, f.y, f.z);
     let (wx, wy, wz) = (w_e.x, w_e.y, w_e.z);
     let z1 = wz * x2 - wy - wy * x1 * x1 + wx * x1 * x2;
     let z2 = -wz * x1 + wx + wx * x2 * x2 - wy * x1 * x2;
     let e1 = (vc_e.z * x1 - vc_e.x) * x3;
     let e2 = (vc_e.z * x2 - vc_e.y) * x3;
+    Vector3::new(
+        vq_e.x * x3 - vq_e.z * x1 * x3 + z1 + e1,
+        vq_e.y * x3 - vq_e.z * x2 * x3 + z2 + e2,
+        -vq_e.z * x3 * x3 + vc_e.z * x3 * x3 - (wy * x1 - wx * x2) * x3,
+    )
+}
+
+/// Time derivative of the whole state: the features', `r_q' = v_q`, `v_q' = 0`.
+pub fn state_derivative(x: &StateVector, vq_e: &Vector3<f64>, vc_e: &Vector3<f64>, w_e: &Vector3<f64>) -> StateVector {
+    let f = feature_derivative(&x.fixed_rows::<3>(X1).into_owned(), vq_e, vc_e, w_e);
     let mut d = StateVector::zeros();
-    d[X1] = vq_e.x * x3 - vq_e.z * x1 * x3 + z1 + e1;
-    d[X2] = vq_e.y * x3 - vq_e.z * x2 * x3 + z2 + e2;
-    d[X3] = -vq_e.z * x3 * x3 + vc_e.z * x3 * x3 - (wy * x1 - wx * x2) * x3;
-    d[POS] = x[VEL];
-    d[POS + 1] = x[VEL + 1];
-    d[POS + 2] = x[VEL + 2];
+    d.fixed_rows_mut::<3>(X1).copy_from(&f);
+    d.fixed_rows_mut::<3>(POS).copy_from(&x.fixed_rows::<3>(VEL));
     d
 }
 
-/// The process model for one interval: RK4 with the frame's rotation precomputed at every
-/// stage time, so propagating a sigma point costs only the derivative evaluations.
+/// The process model for one interval: RK4 on the features with the frame's rotation
+/// precomputed at every stage time. The target's position and velocity are linear
+/// (`r_q += v_q dt`, which RK4 reproduces exactly), so only the features are integrated
+/// stage by stage, and the target velocity in `e` axes at a stage does not depend on the
+/// stage's state.
 #[derive(Debug, Clone, Copy)]
 pub struct TargetProcess {
     substeps: usize,
@@ -88,25 +97,30 @@ impl TargetProcess {
         }
         Self { substeps, h_s, w_e: motion.w_e_radps, R_en, vc_e }
     }
-
-    fn derivative(&self, stage: usize, x: &StateVector) -> StateVector {
-        let v_q = Vector3::new(x[VEL], x[VEL + 1], x[VEL + 2]);
-        state_derivative(x, &(self.R_en[stage] * v_q), &self.vc_e[stage], &self.w_e)
-    }
 }
 
 impl ProcessModel<N_X> for TargetProcess {
     fn propagate(&self, x0: &StateVector) -> StateVector {
         let h = self.h_s;
-        let mut x = *x0;
+        let v_q = x0.fixed_rows::<3>(VEL).into_owned();
+        let d = |k: usize, f: &Vector3<f64>, vq_e: &Vector3<f64>| feature_derivative(f, vq_e, &self.vc_e[k], &self.w_e);
+        let mut f = x0.fixed_rows::<3>(X1).into_owned();
+        let mut vq_a = self.R_en[0] * v_q;
         for s in 0..self.substeps {
             let (a, m, b) = (2 * s, 2 * s + 1, 2 * s + 2);
-            let k1 = self.derivative(a, &x);
-            let k2 = self.derivative(m, &(x + k1 * (0.5 * h)));
-            let k3 = self.derivative(m, &(x + k2 * (0.5 * h)));
-            let k4 = self.derivative(b, &(x + k3 * h));
-            x += (k1 + (k2 + k3) * 2.0 + k4) * (h / 6.0);
+            let vq_m = self.R_en[m] * v_q;
+            let vq_b = self.R_en[b] * v_q;
+            let k1 = d(a, &f, &vq_a);
+            let k2 = d(m, &(f + k1 * (0.5 * h)), &vq_m);
+            let k3 = d(m, &(f + k2 * (0.5 * h)), &vq_m);
+            let k4 = d(b, &(f + k3 * h), &vq_b);
+            f += (k1 + (k2 + k3) * 2.0 + k4) * (h / 6.0);
+            vq_a = vq_b;
         }
+        let mut x = *x0;
+        x.fixed_rows_mut::<3>(X1).copy_from(&f);
+        let r_q = x0.fixed_rows::<3>(POS) + v_q * (h * self.substeps as f64);
+        x.fixed_rows_mut::<3>(POS).copy_from(&r_q);
         x
     }
 }

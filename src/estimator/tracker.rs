@@ -20,7 +20,7 @@ use super::ukf::{Belief, Prediction, Ukf, UkfError};
 use super::{Estimate, StateCovariance, StateVector, N_SIGMA, N_X};
 use crate::camera::{BoxPx, Intrinsics};
 use crate::config::{ConfigError, Validate};
-use crate::geometry::{self, camera_kinematics, CameraKinematics, CameraMount, ImageFeature, VehicleState};
+use crate::geometry::{self, camera_kinematics, CameraKinematics, CameraMount, Frame, ImageFeature, VehicleState};
 
 /// Inputs the estimator refuses (the state is left untouched).
 #[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
@@ -215,7 +215,7 @@ impl TargetEstimator {
         self.counters.steps += 1;
         let pose = Pose { t_s, kin: camera_kinematics(self.cfg.frame, vehicle, &self.mount) };
         let meas = bbox.and_then(|b| {
-            let m = self.box_measurement(vehicle, b);
+            let m = self.box_measurement(vehicle, &pose.kin, b);
             if m.is_none() {
                 self.counters.boxes_unmappable += 1;
             }
@@ -254,7 +254,7 @@ impl TargetEstimator {
             return None;
         }
         let pose = Pose { t_s, kin: camera_kinematics(self.cfg.frame, vehicle, &self.mount) };
-        let m = self.box_measurement(vehicle, bbox)?;
+        let m = self.box_measurement(vehicle, &pose.kin, bbox)?;
         let q = self.adaptive.status();
         let (pred, _) = self.predict(&track, &pose, &q.q_diag).ok()?;
         let ctx = self.context(&pose.kin.R_ne, track.heading_rad);
@@ -320,9 +320,14 @@ impl TargetEstimator {
     /// The box as the filter measures it: mapped into the estimator frame (exact centre,
     /// first-order area), with the variances of its rows. `None` if it maps behind the
     /// level camera.
-    fn box_measurement(&self, vehicle: &VehicleState, b: &BoxPx) -> Option<BoxMeasurement> {
+    fn box_measurement(&self, vehicle: &VehicleState, kin: &CameraKinematics, b: &BoxPx) -> Option<BoxMeasurement> {
         let f: ImageFeature = self.intrinsics.feature(b);
-        let R_ec = geometry::R_ec(self.cfg.frame, vehicle, &self.mount);
+        // geometry::R_ec, from the kinematics already at hand (one attitude decomposition
+        // per step instead of two).
+        let R_ec = match self.cfg.frame {
+            Frame::Camera => Rotation3::identity(),
+            Frame::Level => kin.R_ne.inverse() * geometry::R_nc(vehicle, &self.mount),
+        };
         let g = geometry::rotate_feature(&f, &R_ec)?;
         let (u, v) = self.intrinsics.to_pixels(g.x1, g.x2);
         let area_scale = g.area_px2 / f.area_px2;

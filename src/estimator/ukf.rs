@@ -54,7 +54,7 @@ pub struct Belief<const N: usize> {
 
 impl<const N: usize> Belief<N> {
     pub fn is_finite(&self) -> bool {
-        self.x.iter().chain(self.P.iter()).all(|v| v.is_finite())
+        all_finite(self.x.as_slice()) && all_finite(self.P.as_slice())
     }
 }
 
@@ -116,6 +116,14 @@ pub struct Correction<const N: usize, const M: usize> {
     pub nis: f64,
 }
 
+/// Sigma points and the scaled square root they were drawn with.
+struct SigmaSet<const N: usize, const L: usize> {
+    points: SMatrix<f64, N, L>,
+    /// Lower Cholesky factor of `(n + λ) P`.
+    sqrt: SMatrix<f64, N, N>,
+    jittered: bool,
+}
+
 /// Relative jitter levels tried when a covariance is not numerically positive definite
 /// (times the mean diagonal, plus a tiny absolute term).
 const JITTER_REL: [f64; 3] = [1e-12, 1e-9, 1e-6];
@@ -159,15 +167,24 @@ impl<const N: usize, const L: usize> Ukf<N, L> {
 
     /// The sigma points of a belief as columns, and whether jitter was needed.
     pub fn sigma_points(&self, b: &Belief<N>) -> Result<(SMatrix<f64, N, L>, bool), UkfError> {
-        let (Lf, jittered) = cholesky_lower(&(b.P * self.scale))?;
-        let mut s = SMatrix::<f64, N, L>::zeros();
-        s.set_column(0, &b.x);
-        for k in 0..N {
-            let col = Lf.column(k);
-            s.set_column(k + 1, &(b.x + col));
-            s.set_column(N + k + 1, &(b.x - col));
+        self.sigma_set(b).map(|s| (s.points, s.jittered))
+    }
+
+    fn sigma_set(&self, b: &Belief<N>) -> Result<SigmaSet<N, L>, UkfError> {
+        let (sqrt, jittered) = cholesky_lower(&(b.P * self.scale))?;
+        let mut points = SMatrix::<f64, N, L>::zeros();
+        let x = b.x.as_slice();
+        // Column 0 is x, columns 1..=N are x + L_k, columns N+1..=2N are x − L_k.
+        let (centre, rest) = points.as_mut_slice().split_at_mut(N);
+        centre.copy_from_slice(x);
+        let (plus, minus) = rest.split_at_mut(N * N);
+        for ((p, m), lk) in plus.chunks_exact_mut(N).zip(minus.chunks_exact_mut(N)).zip(sqrt.as_slice().chunks_exact(N)) {
+            for (((pi, mi), xi), li) in p.iter_mut().zip(m.iter_mut()).zip(x).zip(lk) {
+                *pi = xi + li;
+                *mi = xi - li;
+            }
         }
-        Ok((s, jittered))
+        Ok(SigmaSet { points, sqrt, jittered })
     }
 
     /// Predict with process model `f` and additive process noise `Q`.
@@ -182,12 +199,12 @@ impl<const N: usize, const L: usize> Ukf<N, L> {
         for i in 0..L {
             prop.set_column(i, &f.propagate(&sigmas.column(i).into_owned()));
         }
-        if !prop.iter().all(|v| v.is_finite()) {
+        if !all_finite(prop.as_slice()) {
             return Err(UkfError::NonFinite);
         }
-        let x = prop * self.wm;
-        let dev = deviations(&prop, &x);
-        let spread = symmetric(&(weighted(&dev, &self.wc) * dev.transpose()));
+        let x = weighted_mean(&prop, &self.wm);
+        subtract_from_columns(&mut prop, &x);
+        let spread = symmetric(&weighted_outer(&prop, &self.wc, &prop));
         Ok(Prediction { belief: Belief { x, P: spread + Q }, spread, jittered })
     }
 
@@ -197,21 +214,25 @@ impl<const N: usize, const L: usize> Ukf<N, L> {
         predicted: &Belief<N>,
         h: &impl MeasurementModel<N, M>,
     ) -> Result<MeasurementPrediction<N, M>, UkfError> {
-        let (sigmas, jittered) = self.sigma_points(predicted)?;
+        let sig = self.sigma_set(predicted)?;
         let mut zs = SMatrix::<f64, M, L>::zeros();
         for i in 0..L {
-            zs.set_column(i, &h.measure(&sigmas.column(i).into_owned()));
+            zs.set_column(i, &h.measure(&sig.points.column(i).into_owned()));
         }
-        if !zs.iter().all(|v| v.is_finite()) {
+        if !all_finite(zs.as_slice()) {
             return Err(UkfError::NonFinite);
         }
-        let z = zs * self.wm;
-        let dz = deviations(&zs, &z);
-        let dx = deviations(&sigmas, &predicted.x);
-        let dz_w = weighted(&dz, &self.wc);
-        let Pzz = symmetric(&(dz_w * dz.transpose()));
-        let Pxz = weighted(&dx, &self.wc) * dz.transpose();
-        Ok(MeasurementPrediction { z, Pzz, Pxz, jittered })
+        // The state deviations are exactly 0 and ±√((n+λ)P) columns, and the outer weights
+        // are equal: Pxz = W_i Σ_k L_k (z_{k+1} − z_{N+k+1})ᵀ (the mean cancels).
+        let mut dz_pairs = SMatrix::<f64, M, N>::zeros();
+        for k in 0..N {
+            dz_pairs.set_column(k, &(zs.column(k + 1) - zs.column(N + k + 1)));
+        }
+        let Pxz = weighted_outer(&sig.sqrt, &SVector::<f64, N>::repeat(self.wc[1]), &dz_pairs);
+        let z = weighted_mean(&zs, &self.wm);
+        subtract_from_columns(&mut zs, &z);
+        let Pzz = symmetric(&weighted_outer(&zs, &self.wc, &zs));
+        Ok(MeasurementPrediction { z, Pzz, Pxz, jittered: sig.jittered })
     }
 
     /// Fuse measurement `z` with noise `R` into `predicted`, given its measurement prediction.
@@ -238,22 +259,58 @@ impl<const N: usize, const L: usize> Ukf<N, L> {
     }
 }
 
-/// Columns of `m` minus `mean`.
-fn deviations<const R: usize, const C: usize>(m: &SMatrix<f64, R, C>, mean: &SVector<f64, R>) -> SMatrix<f64, R, C> {
-    let mut d = *m;
-    for mut col in d.column_iter_mut() {
-        col -= mean;
+/// `Σ_k w_k m_k` over the columns `m_k`.
+fn weighted_mean<const R: usize, const C: usize>(m: &SMatrix<f64, R, C>, w: &SVector<f64, C>) -> SVector<f64, R> {
+    let mut out = [0.0; R];
+    for (col, wk) in m.as_slice().chunks_exact(R).zip(w.iter()) {
+        for (o, v) in out.iter_mut().zip(col) {
+            *o += wk * v;
+        }
     }
-    d
+    SVector::from(out)
 }
 
-/// Columns of `m` scaled by `w`.
-fn weighted<const R: usize, const C: usize>(m: &SMatrix<f64, R, C>, w: &SVector<f64, C>) -> SMatrix<f64, R, C> {
-    let mut d = *m;
-    for (mut col, wi) in d.column_iter_mut().zip(w.iter()) {
-        col *= *wi;
+/// Subtracts `v` from every column of `m`, in place.
+fn subtract_from_columns<const R: usize, const C: usize>(m: &mut SMatrix<f64, R, C>, v: &SVector<f64, R>) {
+    for col in m.as_mut_slice().chunks_exact_mut(R) {
+        for (c, vi) in col.iter_mut().zip(v.iter()) {
+            *c -= vi;
+        }
     }
-    d
+}
+
+/// `Σ_k w_k a_k b_kᵀ` over the columns of `a` and `b`, written as column AXPYs over
+/// contiguous memory so the compiler vectorises it (nalgebra's generic product for these
+/// small static shapes does not).
+fn weighted_outer<const R: usize, const C: usize, const K: usize>(
+    a: &SMatrix<f64, R, K>,
+    w: &SVector<f64, K>,
+    b: &SMatrix<f64, C, K>,
+) -> SMatrix<f64, R, C> {
+    let mut out = [[0.0; R]; C];
+    for ((ak, bk), wk) in a.as_slice().chunks_exact(R).zip(b.as_slice().chunks_exact(C)).zip(w.iter()) {
+        for (col, bjk) in out.iter_mut().zip(bk) {
+            let s = wk * bjk;
+            for (o, aik) in col.iter_mut().zip(ak) {
+                *o += s * aik;
+            }
+        }
+    }
+    SMatrix::from(out)
+}
+
+/// Whether every value is finite: `v − v` is 0 for a finite `v` and NaN otherwise, so one
+/// branch-free pass (that the compiler vectorises) replaces a branch per element.
+fn all_finite(values: &[f64]) -> bool {
+    let mut acc = [0.0f64; 4];
+    let mut chunks = values.chunks_exact(4);
+    for c in &mut chunks {
+        for (a, v) in acc.iter_mut().zip(c) {
+            *a += v - v;
+        }
+    }
+    let rest: f64 = chunks.remainder().iter().map(|v| v - v).sum();
+    (acc[0] + acc[1] + acc[2] + acc[3] + rest).is_finite()
 }
 
 /// `(A + Aᵀ)/2`.
@@ -267,7 +324,7 @@ pub fn cholesky_lower<const D: usize>(a: &SMatrix<f64, D, D>) -> Result<(SMatrix
     if let Some(c) = Cholesky::<f64, Const<D>>::new(*a) {
         return Ok((c.l(), false));
     }
-    if !a.iter().all(|v| v.is_finite()) {
+    if !all_finite(a.as_slice()) {
         return Err(UkfError::CovarianceNotPositiveDefinite);
     }
     let sym = symmetric(a);
@@ -318,11 +375,12 @@ mod tests {
         let b = belief();
         let (s, jit) = u.sigma_points(&b).unwrap();
         assert!(!jit);
-        let x = s * u.mean_weights();
-        let d = deviations(&s, &x);
+        let x = weighted_mean(&s, u.mean_weights());
+        let mut d = s;
+        subtract_from_columns(&mut d, &x);
         // With β = 2 the central covariance weight differs, but Σ Wc dev devᵀ still gives P
         // because the central deviation is zero.
-        let P = weighted(&d, u.covariance_weights()) * d.transpose();
+        let P = weighted_outer(&d, u.covariance_weights(), &d);
         assert!((x - b.x).norm() < 1e-12);
         assert!((P - b.P).norm() < 1e-12);
     }
@@ -358,6 +416,30 @@ mod tests {
         assert_eq!(cholesky_lower(&indefinite), Err(UkfError::CovarianceNotPositiveDefinite));
         let nan = SMatrix::<f64, 2, 2>::new(f64::NAN, 0.0, 0.0, 1.0);
         assert!(cholesky_lower(&nan).is_err());
+    }
+
+    #[test]
+    fn the_weighted_outer_product_is_a_weighted_matrix_product() {
+        let a = SMatrix::<f64, 3, 5>::from_fn(|i, j| (i as f64 + 1.0) * (j as f64 - 2.0).powi(2) - 0.3 * j as f64);
+        let b = SMatrix::<f64, 2, 5>::from_fn(|i, j| (i as f64 - 0.5) * (j as f64 + 1.0).sqrt());
+        let w = SVector::<f64, 5>::from([0.1, -0.2, 0.3, 0.4, 2.0]);
+        let expect = a * SMatrix::<f64, 5, 5>::from_diagonal(&w) * b.transpose();
+        assert!((weighted_outer(&a, &w, &b) - expect).norm() < 1e-13);
+        assert!((weighted_mean(&a, &w) - a * w).norm() < 1e-13);
+    }
+
+    #[test]
+    fn all_finite_finds_any_nan_or_infinity() {
+        let mut v = [1.0; 11];
+        assert!(all_finite(&v));
+        for i in 0..v.len() {
+            for bad in [f64::NAN, f64::INFINITY, f64::NEG_INFINITY] {
+                v[i] = bad;
+                assert!(!all_finite(&v), "{i} {bad}");
+                v[i] = 1.0;
+            }
+        }
+        assert!(all_finite(&[f64::MAX, -f64::MAX, f64::MIN_POSITIVE]));
     }
 
     #[test]
