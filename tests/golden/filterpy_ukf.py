@@ -32,7 +32,7 @@ from filterpy.kalman import MerweScaledSigmaPoints, UnscentedKalmanFilter
 from filterpy.kalman.unscented_transform import unscented_transform
 
 MAX_SUBSTEP_S = 0.05
-MAX_SUBSTEPS = 16
+MAX_SUBSTEPS = 10
 
 
 def skew(w):
