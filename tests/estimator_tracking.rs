@@ -100,3 +100,26 @@ fn the_flat_model_reports_the_centre_not_the_visible_side() {
     // The side centre is 0.9 m from the centre: the report must sit near the centre.
     assert!(to_centre / n < 0.5 * to_side / n, "centre {} side {}", to_centre / n, to_side / n);
 }
+
+#[test]
+fn under_tilt_derolling_fixes_the_flat_model_and_the_box_model_needs_none() {
+    // A multirotor wobbling by ±0.08 rad in roll and pitch: the rolled camera's box encloses
+    // the rotated target. Without de-rolling, the flat model reads the inflated area as a
+    // nearer target; the box model predicts the real camera's box, so it is unaffected.
+    let tilted = |shape| {
+        let cfg = SyntheticConfig { steps: 1000, tilt_amplitude_rad: 0.08, target: TargetConfig { shape, ..TargetConfig::default() }, ..SyntheticConfig::default() };
+        stream(&cfg, &Intrinsics::default(), &CameraMount::default())
+    };
+    let rms = |shape, deroll, samples: &[Sample]| {
+        let mut cfg = EstimatorConfig { box_deroll: deroll, ..EstimatorConfig::default() };
+        cfg.target.shape = shape;
+        cfg.adaptive_q.enabled = false;
+        run(cfg, samples, 5.0).pos_rms_m
+    };
+    let flat = tilted(Shape::Flat);
+    let (raw, derolled) = (rms(Shape::Flat, false, &flat), rms(Shape::Flat, true, &flat));
+    let boxed = rms(Shape::Box, false, &tilted(Shape::Box));
+    println!("tilt 0.08 rad: flat {raw:.3} m without de-roll, {derolled:.3} m with; box model {boxed:.3} m");
+    assert!(derolled < 0.4 * raw, "flat: {raw} -> {derolled}");
+    assert!(boxed < 0.4 * raw && boxed < 0.12, "box model {boxed}");
+}

@@ -203,6 +203,11 @@ pub struct EstimatorConfig {
     pub r_area: AreaNoise,
     /// Box-edge pixel noise σ_e (px) for `r_area = "edge_noise"`.
     pub edge_noise_px: f64,
+    /// In the level frame, undo the camera's roll on the box's size before mapping it: a
+    /// rolled camera's axis-aligned box encloses the rotated target and over-states its
+    /// area by ≈ (w² + h²)·|roll| (27% for a car side at 0.08 rad). Flat model in `level`
+    /// only: the box model predicts the real camera's box itself.
+    pub box_deroll: bool,
     /// Measurement noise variances `[u (px²), v (px²), a (px⁴), r_c (m², ×3)]`.
     pub r_diag: [f64; 6],
     /// Initial process noise variances per `q_reference_dt_s` step, state order.
@@ -240,6 +245,7 @@ impl Default for EstimatorConfig {
             area_measurement: AreaMeasurement::Area,
             r_area: AreaNoise::Fixed,
             edge_noise_px: 2.0,
+            box_deroll: true,
             r_diag: [20.0, 20.0, 500.0, 1e-4, 1e-4, 1e-4],
             q0_diag: [0.08e-2, 0.08e-2, 0.02e-2, 5e-2, 5e-2, 5e-2, 1e-2, 1e-2, 1e-2],
             q_reference_dt_s: 0.02,

@@ -153,14 +153,17 @@ pub struct MeasurementContext {
 pub enum ShapeGeometry {
     /// A flat side of area `A` (m²) facing the camera.
     Flat { area_m2: f64 },
-    /// The 8 corners of the target box relative to its centre, in `e` axes (m).
-    Box { corners_e_m: [Vector3<f64>; 8] },
+    /// The 8 corners of the target box relative to its centre, in `e` axes (m), and the
+    /// rotation from `e` to the real camera: the model predicts the box the REAL camera's
+    /// detector reports (axis-aligned in its rolled image) and maps it into `e` exactly as
+    /// the measurement is mapped (`geometry::rotate_feature`), so no de-rolling is needed.
+    Box { corners_e_m: [Vector3<f64>; 8], R_ce: Matrix3<f64> },
 }
 
 impl ShapeGeometry {
     /// The geometry of `target` with heading `heading_rad` (NED yaw of the length axis),
-    /// seen from a frame with rotation `R_ne`.
-    pub fn new(target: &TargetConfig, heading_rad: f64, R_ne: &Matrix3<f64>) -> Self {
+    /// seen from a frame with rotation `R_ne`, by a real camera with `R_ec` (real → `e`).
+    pub fn new(target: &TargetConfig, heading_rad: f64, R_ne: &Matrix3<f64>, R_ec: &Matrix3<f64>) -> Self {
         match target.shape {
             Shape::Flat => ShapeGeometry::Flat { area_m2: target.side_area_m2() },
             Shape::Box => {
@@ -173,7 +176,7 @@ impl ShapeGeometry {
                     let sign = |bit: usize| if k & bit == 0 { -1.0 } else { 1.0 };
                     *c = R_et * Vector3::new(sign(1) * half.x, sign(2) * half.y, sign(4) * half.z);
                 }
-                ShapeGeometry::Box { corners_e_m }
+                ShapeGeometry::Box { corners_e_m, R_ce: R_ec.transpose() }
             }
         }
     }
@@ -203,26 +206,31 @@ impl MeasurementContext {
                 };
                 Vector3::new(self.fx * x1 + self.cu, self.fy * x2 + self.cv, a)
             }
-            ShapeGeometry::Box { corners_e_m } => {
+            ShapeGeometry::Box { corners_e_m, R_ce } => {
                 let x3g = self.guarded_x3(x3.abs());
                 let p = Vector3::new(x1, x2, 1.0) / x3g;
+                // The bounding box in the real camera's normalised image.
                 let (mut umin, mut umax, mut vmin, mut vmax) = (f64::MAX, f64::MIN, f64::MAX, f64::MIN);
                 for c in corners_e_m.iter() {
-                    let q = p + c;
+                    let q = R_ce * (p + c);
                     let z = q.z.max(MIN_CORNER_DEPTH_M);
-                    let (u, v) = (self.fx * q.x / z + self.cu, self.fy * q.y / z + self.cv);
+                    let (u, v) = (q.x / z, q.y / z);
                     umin = umin.min(u);
                     umax = umax.max(u);
                     vmin = vmin.min(v);
                     vmax = vmax.max(v);
                 }
-                let area = (umax - umin) * (vmax - vmin);
+                // Mapped into `e` like a measured box: centre through the rotation, area by
+                // the homography's Jacobian 1/q3³ (geometry::rotate_feature).
+                let q = R_ce.transpose() * Vector3::new(0.5 * (umin + umax), 0.5 * (vmin + vmax), 1.0);
+                let q3 = q.z.max(1e-6);
+                let area = self.fx * self.fy * (umax - umin) * (vmax - vmin) / (q3 * q3 * q3);
                 let sgn = if x3 < 0.0 { -1.0 } else { 1.0 };
                 let a = match self.area {
                     AreaMeasurement::Area => area * sgn,
                     AreaMeasurement::Sqrt => area.sqrt() * sgn,
                 };
-                Vector3::new(0.5 * (umin + umax), 0.5 * (vmin + vmax), a)
+                Vector3::new(self.fx * q.x / q3 + self.cu, self.fy * q.y / q3 + self.cv, a)
             }
         }
     }
@@ -255,6 +263,35 @@ pub struct BoxMeasurement {
     pub r_diag: Vector3<f64>,
     /// The area (px²) in the estimator frame, whatever channel is measured.
     pub area_px2: f64,
+}
+
+/// Largest roll (rad) at which a box is de-rolled: beyond it the inversion below becomes
+/// ill-conditioned (it is singular at 45°).
+pub const MAX_DEROLL_RAD: f64 = 0.5;
+
+/// The extents `(w', h')` of an axis-aligned rectangle that, rotated by `roll_rad` in the
+/// image, has the axis-aligned bounding box `w × h`:
+/// `w = w' |cos| + h' |sin|`, `h = w' |sin| + h' |cos|`, inverted. A detector's box in a
+/// rolled camera encloses the rotated target, so its area over-states the target's by
+/// ≈ (w'² + h'²)·|roll| — first order in the roll, where the level mapping is exact for
+/// the centre. `None` when the roll is too large or the box is inconsistent with it.
+pub fn derolled_extents(w: f64, h: f64, roll_rad: f64) -> Option<(f64, f64)> {
+    if !(roll_rad.abs() <= MAX_DEROLL_RAD) {
+        return None;
+    }
+    let (s, c) = (roll_rad.sin().abs(), roll_rad.cos().abs());
+    let det = c * c - s * s;
+    let wp = (w * c - h * s) / det;
+    let hp = (h * c - w * s) / det;
+    (wp > 0.0 && hp > 0.0).then_some((wp, hp))
+}
+
+/// The in-image rotation of the real camera's image relative to the estimator frame's, at
+/// the principal point: the angle at which the estimator frame's x axis appears in the real
+/// image (`R_ec` maps real-camera coordinates into the estimator frame).
+pub fn image_roll_rad(R_ec: &Matrix3<f64>) -> f64 {
+    // The estimator frame's x axis in real-camera coordinates is the first row of R_ec.
+    R_ec[(0, 1)].atan2(R_ec[(0, 0)])
 }
 
 /// The initial features `[x1, x2, x3]` that reproduce a box measurement: exact for the flat
@@ -341,7 +378,7 @@ mod tests {
     fn box_initialisation_converges_to_the_generating_features() {
         let target = TargetConfig { shape: Shape::Box, ..TargetConfig::default() };
         let R_ne = *crate::geometry::R_bc_forward().matrix();
-        let shape = ShapeGeometry::new(&target, 0.7, &R_ne);
+        let shape = ShapeGeometry::new(&target, 0.7, &R_ne, &Matrix3::identity());
         let ctx = context(&Intrinsics::default(), &R_ne, AreaMeasurement::Sqrt, 1e-3, shape);
         let mut x = StateVector::zeros();
         x[X1] = 0.08;
@@ -354,9 +391,34 @@ mod tests {
     }
 
     #[test]
+    fn derolling_recovers_a_rotated_rectangle() {
+        for roll in [-0.4, -0.1, 0.0, 0.05, 0.3] {
+            let (wp, hp) = (120.0, 40.0);
+            // Bounding box of the rectangle rotated by `roll`.
+            let (s, c) = (f64::sin(roll).abs(), f64::cos(roll).abs());
+            let (w, h) = (wp * c + hp * s, wp * s + hp * c);
+            let (a, b) = derolled_extents(w, h, roll).unwrap();
+            assert!((a - wp).abs() < 1e-9 && (b - hp).abs() < 1e-9, "{roll}: {a} {b}");
+        }
+        assert_eq!(derolled_extents(100.0, 100.0, 0.7), None);
+        // A square box cannot come from a thin rectangle rolled by 0.3 rad.
+        assert_eq!(derolled_extents(100.0, 10.0, 0.3), None);
+    }
+
+    #[test]
+    fn image_roll_of_a_camera_rolled_about_its_optical_axis() {
+        let roll = 0.2;
+        // Real camera rolled by +0.2 about its z axis relative to the level one.
+        let R_ec = *nalgebra::Rotation3::from_axis_angle(&Vector3::z_axis(), roll).matrix();
+        // The level x axis appears at −roll in the real image... or +roll, as defined:
+        let phi = image_roll_rad(&R_ec);
+        assert!((phi.abs() - roll).abs() < 1e-12, "{phi}");
+    }
+
+    #[test]
     fn h_stays_finite_for_any_x3() {
         let target = TargetConfig { shape: Shape::Box, ..TargetConfig::default() };
-        for shape in [ShapeGeometry::Flat { area_m2: 6.9 }, ShapeGeometry::new(&target, 0.0, &Matrix3::identity())] {
+        for shape in [ShapeGeometry::Flat { area_m2: 6.9 }, ShapeGeometry::new(&target, 0.0, &Matrix3::identity(), &Matrix3::identity())] {
             let ctx = context(&Intrinsics::default(), &Matrix3::identity(), AreaMeasurement::Area, 1e-3, shape);
             for x3 in [-1.0, -1e-300, 0.0, 1e-300, 1e-12, 10.0] {
                 let mut x = StateVector::zeros();

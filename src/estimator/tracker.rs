@@ -13,7 +13,7 @@ use super::adaptive_q::AdaptiveQ;
 use super::config::{AreaMeasurement, AreaNoise, EstimatorConfig, RateSource, Shape};
 use super::idx::{POS, VEL, X1, X2, X3};
 use super::target::{
-    context, initial_features, position_jacobian, BoxMeasurement, CameraMotion,
+    context, derolled_extents, image_roll_rad, initial_features, position_jacobian, BoxMeasurement, CameraMotion,
     FullMeasurement, MeasurementContext, ShapeGeometry, TargetProcess, BOX_IDX, RC_IDX, Z_ROWS,
 };
 use super::ukf::{Belief, Prediction, Ukf, UkfError};
@@ -130,6 +130,8 @@ pub struct Counters {
 struct Pose {
     t_s: f64,
     kin: CameraKinematics,
+    /// Real camera → estimator frame (`geometry::R_ec`).
+    R_ec: Rotation3<f64>,
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -213,9 +215,9 @@ impl TargetEstimator {
             return Err(e);
         }
         self.counters.steps += 1;
-        let pose = Pose { t_s, kin: camera_kinematics(self.cfg.frame, vehicle, &self.mount) };
+        let pose = self.pose(t_s, vehicle);
         let meas = bbox.and_then(|b| {
-            let m = self.box_measurement(vehicle, &pose.kin, b);
+            let m = self.box_measurement(&pose, b);
             if m.is_none() {
                 self.counters.boxes_unmappable += 1;
             }
@@ -253,11 +255,11 @@ impl TargetEstimator {
         if dt_s > self.cfg.max_dt_s {
             return None;
         }
-        let pose = Pose { t_s, kin: camera_kinematics(self.cfg.frame, vehicle, &self.mount) };
-        let m = self.box_measurement(vehicle, &pose.kin, bbox)?;
+        let pose = self.pose(t_s, vehicle);
+        let m = self.box_measurement(&pose, bbox)?;
         let q = self.adaptive.status();
         let (pred, _) = self.predict(&track, &pose, &q.q_diag).ok()?;
-        let ctx = self.context(&pose.kin.R_ne, track.heading_rad);
+        let ctx = self.context(&pose, track.heading_rad);
         let mp = self.ukf.predict_measurement(&pred.belief, &FullMeasurement(&ctx)).ok()?;
         mp.rows(BOX_IDX).nis(&m.z, &Matrix3::from_diagonal(&m.r_diag)).ok()
     }
@@ -320,14 +322,28 @@ impl TargetEstimator {
     /// The box as the filter measures it: mapped into the estimator frame (exact centre,
     /// first-order area), with the variances of its rows. `None` if it maps behind the
     /// level camera.
-    fn box_measurement(&self, vehicle: &VehicleState, kin: &CameraKinematics, b: &BoxPx) -> Option<BoxMeasurement> {
-        let f: ImageFeature = self.intrinsics.feature(b);
+    fn pose(&self, t_s: f64, vehicle: &VehicleState) -> Pose {
+        let kin = camera_kinematics(self.cfg.frame, vehicle, &self.mount);
         // geometry::R_ec, from the kinematics already at hand (one attitude decomposition
         // per step instead of two).
         let R_ec = match self.cfg.frame {
             Frame::Camera => Rotation3::identity(),
             Frame::Level => kin.R_ne.inverse() * geometry::R_nc(vehicle, &self.mount),
         };
+        Pose { t_s, kin, R_ec }
+    }
+
+    fn box_measurement(&self, pose: &Pose, b: &BoxPx) -> Option<BoxMeasurement> {
+        let mut f: ImageFeature = self.intrinsics.feature(b);
+        let R_ec = pose.R_ec;
+        if self.cfg.box_deroll && self.cfg.frame == Frame::Level && self.cfg.target.shape == Shape::Flat {
+            // The box encloses the target as the rolled camera sees it; the level camera
+            // sees it unrolled (a flat side facing it is an axis-aligned rectangle there).
+            let roll = image_roll_rad(R_ec.matrix());
+            if let Some((w, h)) = derolled_extents(b.width_px(), b.height_px(), roll) {
+                f.area_px2 = w * h;
+            }
+        }
         let g = geometry::rotate_feature(&f, &R_ec)?;
         let (u, v) = self.intrinsics.to_pixels(g.x1, g.x2);
         let area_scale = g.area_px2 / f.area_px2;
@@ -350,9 +366,10 @@ impl TargetEstimator {
         (m.z.iter().chain(m.r_diag.iter()).all(|v| v.is_finite()) && r3 > 0.0).then_some(m)
     }
 
-    fn context(&self, R_ne: &Rotation3<f64>, heading_rad: f64) -> MeasurementContext {
-        let shape = ShapeGeometry::new(&self.cfg.target, heading_rad, R_ne.matrix());
-        context(&self.intrinsics, R_ne.matrix(), self.cfg.area_measurement, self.cfg.x3_min_per_m, shape)
+    fn context(&self, pose: &Pose, heading_rad: f64) -> MeasurementContext {
+        let R_ne = pose.kin.R_ne.matrix();
+        let shape = ShapeGeometry::new(&self.cfg.target, heading_rad, R_ne, pose.R_ec.matrix());
+        context(&self.intrinsics, R_ne, self.cfg.area_measurement, self.cfg.x3_min_per_m, shape)
     }
 
     /// The camera's motion between the track's pose and `now`.
@@ -387,7 +404,7 @@ impl TargetEstimator {
         let dt = pose.t_s - track.pose.t_s;
         let q = self.adaptive.status();
         let (pred, motion) = self.predict(track, pose, &q.q_diag)?;
-        let ctx = self.context(&pose.kin.R_ne, track.heading_rad);
+        let ctx = self.context(&pose, track.heading_rad);
         let mp = self.ukf.predict_measurement(&pred.belief, &FullMeasurement(&ctx))?;
         let jitters = pred.jittered as u64 + mp.jittered as u64;
         let r_c = pose.kin.r_c_ned_m;
@@ -502,9 +519,9 @@ impl TargetEstimator {
         let R_ne = pose.kin.R_ne;
         let flat_area = self.cfg.target.side_area_m2();
         // The box model's heading before any velocity: the long side faces the camera.
-        let guess = initial_features(&self.context(&R_ne, 0.0), m, flat_area);
+        let guess = initial_features(&self.context(pose, 0.0), m, flat_area);
         let heading_rad = facing_heading(&(R_ne * Vector3::new(guess.x, guess.y, 1.0)));
-        let f = initial_features(&self.context(&R_ne, heading_rad), m, flat_area);
+        let f = initial_features(&self.context(pose, heading_rad), m, flat_area);
         if !(f.z > self.cfg.x3_min_per_m && f.iter().all(|v| v.is_finite())) {
             return None;
         }
