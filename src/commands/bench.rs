@@ -8,6 +8,7 @@
 //! that fills even a 1500-sample window. Reported: median and p99 ns per step, adaptive Q
 //! on (N = 150), off, and on with N = 1500.
 
+use std::io::Write as _;
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -77,28 +78,35 @@ pub fn main(args: Args) -> anyhow::Result<()> {
         let (text, _) = trace::record(&bench_config(true, 150), &Intrinsics::default(), &CameraMount::default(), &samples)?;
         std::fs::write(path, text).with_context(|| format!("writing {}", path.display()))?;
     }
-    if args.json {
-        println!(
-            "{}",
-            serde_json::json!({
-                "step_ns_median": adaptive.median_ns,
-                "step_ns_p99": adaptive.p99_ns,
-                "step_ns_median_constant_q": constant.median_ns,
-                "step_ns_median_n1500": n1500.median_ns,
-                "steps": args.steps,
-            })
+    let out = if args.json {
+        let obj = serde_json::json!({
+            "step_ns_median": adaptive.median_ns,
+            "step_ns_p99": adaptive.p99_ns,
+            "step_ns_median_constant_q": constant.median_ns,
+            "step_ns_median_n1500": n1500.median_ns,
+            "steps": args.steps,
+        });
+        format!("{obj}\n")
+    } else {
+        let mut out = format!(
+            "estimator step (predict + full update + adaptive Q), {} timed steps after {} warm-up\n",
+            args.steps, BENCH_WARMUP_STEPS
         );
-        return Ok(());
+        for (name, t) in [("adaptive Q, N = 150", &adaptive), ("constant Q", &constant), ("adaptive Q, N = 1500", &n1500)] {
+            out += &format!(
+                "  {name:<22} median {:>6} ns   p99 {:>6} ns   (adaptive Q in use: {:.0}% of steps)\n",
+                t.median_ns,
+                t.p99_ns,
+                100.0 * t.adapted_share
+            );
+        }
+        out += &format!("  N = 1500 / N = 150: {:.3}\n", n1500.median_ns as f64 / adaptive.median_ns as f64);
+        out
+    };
+    // A closed stdout (`| head`) is the reader's choice, not an error worth a panic.
+    match std::io::stdout().write_all(out.as_bytes()) {
+        Err(e) if e.kind() != std::io::ErrorKind::BrokenPipe => return Err(e.into()),
+        _ => {}
     }
-    println!("estimator step (predict + full update + adaptive Q), {} timed steps after {} warm-up", args.steps, BENCH_WARMUP_STEPS);
-    for (name, t) in [("adaptive Q, N = 150", &adaptive), ("constant Q", &constant), ("adaptive Q, N = 1500", &n1500)] {
-        println!(
-            "  {name:<22} median {:>6} ns   p99 {:>6} ns   (adaptive Q in use: {:.0}% of steps)",
-            t.median_ns,
-            t.p99_ns,
-            100.0 * t.adapted_share
-        );
-    }
-    println!("  N = 1500 / N = 150: {:.3}", n1500.median_ns as f64 / adaptive.median_ns as f64);
     Ok(())
 }

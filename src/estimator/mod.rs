@@ -16,14 +16,20 @@
 //!
 //! # Public interface (the contract the controller, `sim` and `run` are written against)
 //! - `TargetEstimator::new(cfg: EstimatorConfig, intrinsics: Intrinsics, mount: CameraMount)
-//!    -> Result<TargetEstimator, ConfigError>`
+//!   -> Result<TargetEstimator, ConfigError>`
 //! - `TargetEstimator::step(&mut self, t_s: f64, vehicle: &VehicleState, bbox: Option<&BoxPx>)
-//!    -> Result<StepReport, EstimatorError>`: advance from the last step to `t_s` (s, any
-//!    monotonic clock) with the camera motion taken from `vehicle` (the pose at `t_s`, i.e. at
-//!    the box's capture time), then fuse the box (real-camera pixels) if any, else the camera
-//!    position only. The first box initialises the filter.
+//!   -> Result<StepReport, EstimatorError>`: advance from the last step to `t_s` (s, any
+//!   monotonic clock) with the camera motion taken from `vehicle` (the pose at `t_s`, i.e. at
+//!   the box's capture time), then fuse the box (real-camera pixels) if any, else the camera
+//!   position only. The first box initialises the filter. The report says what was fused
+//!   (`Fusion`), the innovation, and the step's model inputs.
+//! - `TargetEstimator::box_nis(&self, t_s, vehicle, bbox) -> Option<f64>`: the NIS of a
+//!   candidate box against the prediction, without changing anything (target selection).
 //! - `TargetEstimator::estimate(&self) -> Option<Estimate>` (None until initialised).
 //! - `TargetEstimator::counters(&self) -> &Counters`, `reset(&mut self)`.
+
+// Comparisons are written `!(a > b)` on purpose where a NaN must take the safe branch.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
 
 pub mod adaptive_q;
 pub mod config;

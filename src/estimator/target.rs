@@ -149,6 +149,7 @@ pub struct MeasurementContext {
 }
 
 /// The target's shape as the measurement model sees it at one instant.
+#[allow(clippy::large_enum_variant)] // built once per step on the stack; boxing would allocate
 #[derive(Debug, Clone, Copy)]
 pub enum ShapeGeometry {
     /// A flat side of area `A` (m²) facing the camera.

@@ -404,7 +404,7 @@ impl TargetEstimator {
         let dt = pose.t_s - track.pose.t_s;
         let q = self.adaptive.status();
         let (pred, motion) = self.predict(track, pose, &q.q_diag)?;
-        let ctx = self.context(&pose, track.heading_rad);
+        let ctx = self.context(pose, track.heading_rad);
         let mp = self.ukf.predict_measurement(&pred.belief, &FullMeasurement(&ctx))?;
         let jitters = pred.jittered as u64 + mp.jittered as u64;
         let r_c = pose.kin.r_c_ned_m;

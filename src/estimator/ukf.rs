@@ -301,6 +301,7 @@ fn weighted_outer<const R: usize, const C: usize, const K: usize>(
 
 /// Whether every value is finite: `v − v` is 0 for a finite `v` and NaN otherwise, so one
 /// branch-free pass (that the compiler vectorises) replaces a branch per element.
+#[allow(clippy::eq_op)]
 fn all_finite(values: &[f64]) -> bool {
     let mut acc = [0.0f64; 4];
     let mut chunks = values.chunks_exact(4);
