@@ -19,7 +19,7 @@
 //! References: E. Wan, R. van der Merwe, "The unscented Kalman filter for nonlinear
 //! estimation" (2000); filterpy 2.0.0 `kalman/UKF.py`, `kalman/sigma_points.py`.
 
-use nalgebra::{Cholesky, Const, SMatrix, SVector};
+use nalgebra::{SMatrix, SVector};
 
 /// What can go wrong numerically. The caller decides what to do (the target estimator
 /// resets and reinitialises from the next box).
@@ -96,9 +96,9 @@ impl<const N: usize, const M: usize> MeasurementPrediction<N, M> {
     /// Normalised innovation squared of `z` with noise `R`: `νᵀ (Pzz + R)⁻¹ ν`.
     pub fn nis(&self, z: &SVector<f64, M>, R: &SMatrix<f64, M, M>) -> Result<f64, UkfError> {
         let S = self.Pzz + R;
-        let chol = Cholesky::new(S).ok_or(UkfError::InnovationNotPositiveDefinite)?;
+        let l = cholesky(&S).ok_or(UkfError::InnovationNotPositiveDefinite)?;
         let nu = z - self.z;
-        let nis = nu.dot(&chol.solve(&nu));
+        let nis = nu.dot(&cholesky_solve(&l, &nu));
         if nis.is_finite() { Ok(nis) } else { Err(UkfError::NonFinite) }
     }
 }
@@ -244,11 +244,11 @@ impl<const N: usize, const L: usize> Ukf<N, L> {
         R: &SMatrix<f64, M, M>,
     ) -> Result<Correction<N, M>, UkfError> {
         let S = mp.Pzz + R;
-        let chol = Cholesky::new(S).ok_or(UkfError::InnovationNotPositiveDefinite)?;
+        let l = cholesky(&S).ok_or(UkfError::InnovationNotPositiveDefinite)?;
         // K = Pxz S⁻¹  ⇔  S Kᵀ = Pxzᵀ (S symmetric).
-        let K = chol.solve(&mp.Pxz.transpose()).transpose();
+        let K = cholesky_solve(&l, &mp.Pxz.transpose()).transpose();
         let nu = z - mp.z;
-        let nis = nu.dot(&chol.solve(&nu));
+        let nis = nu.dot(&cholesky_solve(&l, &nu));
         let x = predicted.x + K * nu;
         let P = symmetric(&(predicted.P - K * mp.Pxz.transpose()));
         let belief = Belief { x, P };
@@ -316,14 +316,64 @@ fn all_finite(values: &[f64]) -> bool {
 
 /// `(A + Aᵀ)/2`.
 pub fn symmetric<const D: usize>(a: &SMatrix<f64, D, D>) -> SMatrix<f64, D, D> {
-    (a + a.transpose()) * 0.5
+    SMatrix::from_fn(|i, j| 0.5 * (a[(i, j)] + a[(j, i)]))
+}
+
+/// Lower Cholesky factor `L` (`L Lᵀ = A`) of a symmetric matrix, from its lower triangle;
+/// `None` unless it is numerically positive definite (a NaN fails too). Written out for
+/// these small static sizes (nalgebra's generic factorisation and solves cost several
+/// times more here).
+pub fn cholesky<const D: usize>(a: &SMatrix<f64, D, D>) -> Option<SMatrix<f64, D, D>> {
+    // cols[j][i] = L(i, j): column-major, like SMatrix.
+    let mut cols = [[0.0f64; D]; D];
+    for j in 0..D {
+        let mut d = a[(j, j)];
+        for k in 0..j {
+            d -= cols[k][j] * cols[k][j];
+        }
+        if !(d > 0.0) {
+            return None;
+        }
+        let ljj = d.sqrt();
+        cols[j][j] = ljj;
+        for i in j + 1..D {
+            let mut s = a[(i, j)];
+            for k in 0..j {
+                s -= cols[k][i] * cols[k][j];
+            }
+            cols[j][i] = s / ljj;
+        }
+    }
+    Some(SMatrix::from(cols))
+}
+
+/// Solves `L Lᵀ X = B` by forward and back substitution, `L` from `cholesky`.
+pub fn cholesky_solve<const D: usize, const K: usize>(l: &SMatrix<f64, D, D>, b: &SMatrix<f64, D, K>) -> SMatrix<f64, D, K> {
+    let mut x = *b;
+    for col in x.as_mut_slice().chunks_exact_mut(D) {
+        for i in 0..D {
+            let mut s = col[i];
+            for k in 0..i {
+                s -= l[(i, k)] * col[k];
+            }
+            col[i] = s / l[(i, i)];
+        }
+        for i in (0..D).rev() {
+            let mut s = col[i];
+            for k in i + 1..D {
+                s -= l[(k, i)] * col[k];
+            }
+            col[i] = s / l[(i, i)];
+        }
+    }
+    x
 }
 
 /// Lower Cholesky factor of a symmetric matrix, with a jitter fallback: returns the factor
 /// and whether jitter was needed, or an error when even the largest jitter fails.
 pub fn cholesky_lower<const D: usize>(a: &SMatrix<f64, D, D>) -> Result<(SMatrix<f64, D, D>, bool), UkfError> {
-    if let Some(c) = Cholesky::<f64, Const<D>>::new(*a) {
-        return Ok((c.l(), false));
+    if let Some(l) = cholesky(a) {
+        return Ok((l, false));
     }
     if !all_finite(a.as_slice()) {
         return Err(UkfError::CovarianceNotPositiveDefinite);
@@ -332,8 +382,8 @@ pub fn cholesky_lower<const D: usize>(a: &SMatrix<f64, D, D>) -> Result<(SMatrix
     let mean_diag = (sym.trace() / D as f64).abs().max(f64::MIN_POSITIVE);
     for rel in JITTER_REL {
         let jittered = sym + SMatrix::<f64, D, D>::identity() * (rel * mean_diag + 1e-300);
-        if let Some(c) = Cholesky::<f64, Const<D>>::new(jittered) {
-            return Ok((c.l(), true));
+        if let Some(l) = cholesky(&jittered) {
+            return Ok((l, true));
         }
     }
     Err(UkfError::CovarianceNotPositiveDefinite)
@@ -441,6 +491,18 @@ mod tests {
             }
         }
         assert!(all_finite(&[f64::MAX, -f64::MAX, f64::MIN_POSITIVE]));
+    }
+
+    #[test]
+    fn cholesky_factors_and_solves() {
+        let a = SMatrix::<f64, 3, 3>::new(4.0, 2.0, 0.6, 2.0, 5.0, 1.0, 0.6, 1.0, 3.0);
+        let l = cholesky(&a).unwrap();
+        assert!((l * l.transpose() - a).norm() < 1e-14);
+        assert!(l[(0, 1)] == 0.0 && l[(0, 2)] == 0.0 && l[(1, 2)] == 0.0);
+        let b = SMatrix::<f64, 3, 2>::new(1.0, -2.0, 0.5, 3.0, -1.0, 0.25);
+        assert!((a * cholesky_solve(&l, &b) - b).norm() < 1e-14);
+        assert!(cholesky(&SMatrix::<f64, 2, 2>::new(1.0, 2.0, 2.0, 1.0)).is_none());
+        assert!(cholesky(&SMatrix::<f64, 1, 1>::new(f64::NAN)).is_none());
     }
 
     #[test]
