@@ -328,8 +328,8 @@ pub fn cholesky<const D: usize>(a: &SMatrix<f64, D, D>) -> Option<SMatrix<f64, D
     let mut cols = [[0.0f64; D]; D];
     for j in 0..D {
         let mut d = a[(j, j)];
-        for k in 0..j {
-            d -= cols[k][j] * cols[k][j];
+        for c in &cols[..j] {
+            d -= c[j] * c[j];
         }
         if !(d > 0.0) {
             return None;
@@ -338,8 +338,8 @@ pub fn cholesky<const D: usize>(a: &SMatrix<f64, D, D>) -> Option<SMatrix<f64, D
         cols[j][j] = ljj;
         for i in j + 1..D {
             let mut s = a[(i, j)];
-            for k in 0..j {
-                s -= cols[k][i] * cols[k][j];
+            for c in &cols[..j] {
+                s -= c[i] * c[j];
             }
             cols[j][i] = s / ljj;
         }
