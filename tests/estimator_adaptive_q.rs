@@ -3,7 +3,7 @@
 //! window's scalar operations, not by timing.
 
 use boxtrack::camera::Intrinsics;
-use boxtrack::estimator::config::QWeighting;
+use boxtrack::estimator::config::{QMethod, QWeighting};
 use boxtrack::estimator::synthetic::{stream, Sample, SyntheticConfig};
 use boxtrack::estimator::{EstimatorConfig, Fusion, TargetEstimator};
 use boxtrack::geometry::CameraMount;
@@ -20,8 +20,16 @@ fn estimator(cfg: EstimatorConfig) -> TargetEstimator {
 #[test]
 fn q_stays_within_its_bounds_for_q0_wrong_by_100x_either_way() {
     let s = samples(2000);
-    for (scale, weighting) in [(100.0, QWeighting::Uniform), (0.01, QWeighting::Uniform), (100.0, QWeighting::Fading), (0.01, QWeighting::Fading)] {
+    for (scale, weighting, method) in [
+        (100.0, QWeighting::Uniform, QMethod::Paper),
+        (0.01, QWeighting::Uniform, QMethod::Paper),
+        (100.0, QWeighting::Fading, QMethod::Paper),
+        (0.01, QWeighting::Fading, QMethod::Paper),
+        (100.0, QWeighting::Uniform, QMethod::NisScale),
+        (0.01, QWeighting::Uniform, QMethod::NisScale),
+    ] {
         let mut cfg = EstimatorConfig::default();
+        cfg.adaptive_q.method = method;
         cfg.q0_diag.iter_mut().for_each(|q| *q *= scale);
         cfg.adaptive_q.window_n = 100;
         cfg.adaptive_q.weighting = weighting;
@@ -35,12 +43,12 @@ fn q_stays_within_its_bounds_for_q0_wrong_by_100x_either_way() {
             let e = est.estimate().unwrap();
             for (i, q) in e.q_diag.iter().enumerate() {
                 let q0 = cfg.q0_diag[i];
-                assert!(*q >= lo * q0 * (1.0 - 1e-12) && *q <= hi * q0 * (1.0 + 1e-12), "{scale} {weighting:?}: axis {i}: {q} vs Q0 {q0}");
+                assert!(*q >= lo * q0 * (1.0 - 1e-12) && *q <= hi * q0 * (1.0 + 1e-12), "{scale} {weighting:?} {method:?}: axis {i}: {q} vs Q0 {q0}");
                 moved |= (*q - q0).abs() > 1e-3 * q0;
             }
             assert!(e.x.iter().chain(e.P.iter()).all(|v| v.is_finite()));
         }
-        assert!(adapted > 1000 && moved, "{scale} {weighting:?}: adapted {adapted} steps");
+        assert!(adapted > 1000 && moved, "{scale} {weighting:?} {method:?}: adapted {adapted} steps");
         println!("Q0 × {scale} {weighting:?}: counters {:?}", est.counters());
     }
 }
@@ -48,7 +56,9 @@ fn q_stays_within_its_bounds_for_q0_wrong_by_100x_either_way() {
 #[test]
 fn only_steps_that_fused_a_box_enter_the_window() {
     let s = samples(1000);
-    let mut est = estimator(EstimatorConfig::default());
+    let mut cfg = EstimatorConfig::default();
+    cfg.adaptive_q.method = QMethod::Paper;
+    let mut est = estimator(cfg);
     let mut fused = 0;
     for x in &s {
         if let Fusion::Fused { .. } = est.step(x.t_s, &x.vehicle, x.bbox.as_ref()).unwrap().fusion {
@@ -69,6 +79,7 @@ fn a_step_costs_the_same_for_a_window_of_150_and_of_1500() {
     for n in [150, 1500] {
         let mut cfg = EstimatorConfig::default();
         cfg.adaptive_q.window_n = n;
+        cfg.adaptive_q.method = QMethod::Paper;
         let mut est = estimator(cfg);
         let mut ops = Vec::new();
         for x in &s {

@@ -102,19 +102,19 @@ fn compare(cfg: EstimatorConfig, tag: &str) {
 
 #[test]
 fn matches_filterpy_with_constant_q_in_the_level_frame() {
-    let mut cfg = EstimatorConfig::default();
+    let mut cfg = EstimatorConfig::paper();
     cfg.adaptive_q.enabled = false;
     compare(cfg, "constant-q-level");
 }
 
 #[test]
 fn matches_filterpy_with_adaptive_q_in_the_camera_frame_measuring_sqrt_area() {
-    let mut cfg = EstimatorConfig { frame: Frame::Camera, area_measurement: AreaMeasurement::Sqrt, ..EstimatorConfig::default() };
+    let mut cfg = EstimatorConfig { frame: Frame::Camera, area_measurement: AreaMeasurement::Sqrt, ..EstimatorConfig::paper() };
     cfg.adaptive_q.window_n = 100;
     compare(cfg, "adaptive-q-camera-sqrt");
 }
 
 #[test]
 fn matches_filterpy_with_the_paper_defaults() {
-    compare(EstimatorConfig::default(), "paper-defaults");
+    compare(EstimatorConfig::paper(), "paper-defaults");
 }

@@ -1,6 +1,11 @@
 //! Degenerate and hostile inputs: no panic, no non-finite output, and the counters say what
 //! happened. (A non-positive-definite covariance is injected in `tracker`'s unit tests,
 //! which can reach the state.)
+//!
+//! The paper's filter (`EstimatorConfig::paper()`): these tests exercise gating, coasting and
+//! resets on the synthetic stream, whose flat model and paper R only the paper's large diagonal
+//! feature Q makes consistent (with the structured default, 80 of 250 boxes fall outside the
+//! gate: the flat model's bias on a 3-D box against a 500-px⁴ area variance).
 
 use boxtrack::camera::{BoxPx, Intrinsics};
 use boxtrack::estimator::synthetic::{stream, Sample, SyntheticConfig};
@@ -13,7 +18,7 @@ fn samples(n: usize) -> Vec<Sample> {
 }
 
 fn estimator() -> TargetEstimator {
-    TargetEstimator::new(EstimatorConfig::default(), Intrinsics::default(), CameraMount::default()).unwrap()
+    TargetEstimator::new(EstimatorConfig::paper(), Intrinsics::default(), CameraMount::default()).unwrap()
 }
 
 fn assert_finite(est: &TargetEstimator) {
@@ -120,7 +125,7 @@ fn a_long_dropout_coasts_then_drops_the_estimate() {
             other => panic!("{other:?}"),
         }
     }
-    let cfg = EstimatorConfig::default();
+    let cfg = EstimatorConfig::paper();
     let reset_at = reset_at.expect("a coast longer than max_coast_s drops the estimate");
     assert!((reset_at - s[199].t_s - cfg.max_coast_s).abs() < 0.05, "reset at {reset_at}");
     assert!(coasted >= 495, "{coasted}");

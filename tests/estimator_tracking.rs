@@ -53,7 +53,7 @@ fn converges_in_both_frames_both_shapes_and_both_area_channels() {
         assert!(samples[0].bbox.is_some());
         for frame in [Frame::Level, Frame::Camera] {
             for area in [AreaMeasurement::Area, AreaMeasurement::Sqrt] {
-                let mut cfg = EstimatorConfig { frame, area_measurement: area, ..EstimatorConfig::default() };
+                let mut cfg = EstimatorConfig { frame, area_measurement: area, ..EstimatorConfig::paper() };
                 cfg.target.shape = shape;
                 cfg.adaptive_q.enabled = false;
                 let e = run(cfg, &samples, 5.0);
@@ -71,7 +71,7 @@ fn converges_in_both_frames_both_shapes_and_both_area_channels() {
 fn converges_with_adaptive_q() {
     for shape in [Shape::Flat, Shape::Box] {
         let samples = scene(shape);
-        let mut cfg = EstimatorConfig::default();
+        let mut cfg = EstimatorConfig::paper();
         cfg.target.shape = shape;
         cfg.adaptive_q.window_n = 150;
         let e = run(cfg, &samples, 5.0);
@@ -84,7 +84,7 @@ fn converges_with_adaptive_q() {
 #[test]
 fn the_flat_model_reports_the_centre_not_the_visible_side() {
     let samples = scene(Shape::Flat);
-    let mut cfg = EstimatorConfig::default();
+    let mut cfg = EstimatorConfig::paper();
     cfg.adaptive_q.enabled = false;
     let mut est = TargetEstimator::new(cfg, Intrinsics::default(), CameraMount::default()).unwrap();
     let (mut to_centre, mut to_side, mut n) = (0.0, 0.0, 0.0);
@@ -111,7 +111,7 @@ fn under_tilt_derolling_fixes_the_flat_model_and_the_box_model_needs_none() {
         stream(&cfg, &Intrinsics::default(), &CameraMount::default())
     };
     let rms = |shape, deroll, samples: &[Sample]| {
-        let mut cfg = EstimatorConfig { box_deroll: deroll, ..EstimatorConfig::default() };
+        let mut cfg = EstimatorConfig { box_deroll: deroll, ..EstimatorConfig::paper() };
         cfg.target.shape = shape;
         cfg.adaptive_q.enabled = false;
         run(cfg, samples, 5.0).pos_rms_m

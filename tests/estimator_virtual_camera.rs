@@ -85,7 +85,7 @@ fn the_level_estimator_sees_the_same_box_whatever_the_tilt() {
         let (x1, x2) = project(&R_cn, &v.r_ned_m, &target);
         let (u, vv) = k.to_pixels(x1, x2);
         let b = BoxPx { x0: u - 20.0, y0: vv - 10.0, x1: u + 20.0, y1: vv + 10.0 };
-        let mut est = TargetEstimator::new(EstimatorConfig::default(), k, mount).unwrap();
+        let mut est = TargetEstimator::new(EstimatorConfig::paper(), k, mount).unwrap();
         let rep = est.step(0.0, &v, Some(&b)).unwrap();
         assert!(matches!(rep.fusion, Fusion::Initialised { .. }));
         let e = est.estimate().unwrap();

@@ -1,9 +1,21 @@
-//! Online process-noise estimation after the paper (eq. `Q_estimate`, after Gao et al.).
+//! Online process-noise estimation: the paper's (eq. `Q_estimate`, after Gao et al.) and
+//! covariance matching on the whitened innovations (`method = "nis_scale"`, the default).
 //!
 //! Owns: the window of per-update samples `D_k = P_k + K ε εᵀ Kᵀ − S_pred` (their diagonals
-//! only, since `Q* = diag(|Q̂_ii|)` needs nothing else), its running sums, and the bounds.
-//! Must never: allocate after construction, cost more per step for a longer window, or
-//! return a Q outside `[floor_rel, ceil_rel] × Q0`.
+//! only, since `Q* = diag(|Q̂_ii|)` needs nothing else), its running sums, the NIS scale
+//! integrator, and the bounds. Must never: allocate after construction, cost more per step
+//! for a longer window, or return a Q outside `[floor_rel, ceil_rel] × Q0`.
+//!
+//! # `nis_scale`
+//! `Q = s · Q(Q0)`. A Q that is too small makes the prediction over-confident and the
+//! normalised innovations `NIS = νᵀ S⁻¹ ν` (box rows, m = 3) larger than m on average; too
+//! large, smaller. `E[NIS] = m` is the one equation the innovations give reliably, so one
+//! scalar is estimated: `r̄ = fading mean of min(NIS/m, 10)` (memory `1/(1 − fading_b)`
+//! boxes), `ln s += nis_gain · ln r̄` per box once `window_n` boxes have entered. Every box
+//! counts, fused or gated out (a Q too small gets every box rejected: those are exactly the
+//! samples that say so); the cap keeps one outlier from moving `s` by more than
+//! `nis_gain · ln 10`. Its fixed point does not depend on Q0, only on the structure of Q:
+//! a Q0 wrong by any factor inside the bounds converges to the same Q.
 //!
 //! Samples are stored per reference step (`D / (dt / dt_ref)`), so a window that mixes
 //! intervals still estimates one rate, and the Q applied over `dt` is `Q* · dt / dt_ref`.
@@ -13,7 +25,7 @@
 //! weakly observable directions; it can run away (notes/ukf.md §3). The warm-up uses Q0
 //! until a full window has entered.
 
-use super::config::{AdaptiveQConfig, QWeighting};
+use super::config::{AdaptiveQConfig, QMethod, QWeighting};
 use super::StateVector;
 use super::N_X;
 
@@ -43,8 +55,11 @@ impl CompensatedSum {
 /// What the estimator applies this step and why.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct QStatus {
-    /// Q per reference step (diagonal).
+    /// Q per reference step (diagonal; for `nis_scale` the scaled Q0 the configured form is
+    /// built from).
     pub q_diag: StateVector,
+    /// `nis_scale`: the scale on Q0 (1 otherwise).
+    pub scale: f64,
     /// Whether the estimate (rather than Q0) is in use.
     pub adapted: bool,
     /// Axes held at the floor / ceiling.
@@ -70,7 +85,15 @@ pub struct AdaptiveQ {
     /// Scalar operations on the window (reads, writes, adds of window data), for tests that
     /// show the cost does not depend on the window length.
     ops: u64,
+    /// `nis_scale`: ln s, the fading mean of NIS/m, and the boxes seen.
+    ln_scale: f64,
+    nis_ratio: f64,
+    nis_b_pow: f64,
+    nis_entered: u64,
 }
+
+/// Largest NIS/m one box contributes to the `nis_scale` mean.
+const NIS_RATIO_CAP: f64 = 10.0;
 
 impl AdaptiveQ {
     /// `q0` per reference step.
@@ -89,6 +112,10 @@ impl AdaptiveQ {
             fading: StateVector::zeros(),
             b_pow: 1.0,
             ops: 0,
+            ln_scale: 0.0,
+            nis_ratio: 1.0,
+            nis_b_pow: 1.0,
+            nis_entered: 0,
         }
     }
 
@@ -99,6 +126,34 @@ impl AdaptiveQ {
         self.sums = [CompensatedSum::default(); N_X];
         self.fading = StateVector::zeros();
         self.b_pow = 1.0;
+        // The scale is what was learnt about the process, not about this track: it is kept
+        // across resets (a blackout must not undo it); its NIS memory restarts.
+        self.nis_ratio = 1.0;
+        self.nis_b_pow = 1.0;
+        self.nis_entered = 0;
+    }
+
+    /// The method in use (`None` when adaptation is off).
+    pub fn method(&self) -> Option<QMethod> {
+        self.cfg.enabled.then_some(self.cfg.method)
+    }
+
+    /// `nis_scale`: one box's NIS over `m` rows, fused or gated out.
+    pub fn push_nis(&mut self, nis: f64, m: usize) {
+        if !(self.cfg.enabled && self.cfg.method == QMethod::NisScale && nis.is_finite() && nis >= 0.0 && m > 0) {
+            return;
+        }
+        let r = (nis / m as f64).min(NIS_RATIO_CAP);
+        let b = self.cfg.fading_b;
+        self.nis_b_pow *= b;
+        let d = (1.0 - b) / (1.0 - self.nis_b_pow);
+        self.nis_ratio = self.nis_ratio * (1.0 - d) + r * d;
+        self.nis_entered += 1;
+        if self.nis_entered >= self.cfg.window_n as u64 {
+            let lo = self.cfg.floor_rel.ln();
+            let hi = self.cfg.ceil_rel.ln();
+            self.ln_scale = (self.ln_scale + self.cfg.nis_gain * self.nis_ratio.max(1e-6).ln()).clamp(lo, hi);
+        }
     }
 
     pub fn q0(&self) -> &StateVector {
@@ -117,7 +172,7 @@ impl AdaptiveQ {
 
     /// Adds the diagonal of one sample `D_k`, already divided by `dt / dt_ref`.
     pub fn push(&mut self, d_diag: &StateVector) {
-        if !self.cfg.enabled || !d_diag.iter().all(|v| v.is_finite()) {
+        if !self.cfg.enabled || self.cfg.method != QMethod::Paper || !d_diag.iter().all(|v| v.is_finite()) {
             return;
         }
         match self.cfg.weighting {
@@ -149,9 +204,21 @@ impl AdaptiveQ {
 
     /// The Q (per reference step) to use now.
     pub fn status(&self) -> QStatus {
+        if self.cfg.enabled && self.cfg.method == QMethod::NisScale {
+            let scale = self.ln_scale.exp();
+            let (lo, hi) = (self.cfg.floor_rel.ln(), self.cfg.ceil_rel.ln());
+            let n = N_X;
+            return QStatus {
+                q_diag: self.q0 * scale,
+                scale,
+                adapted: self.ln_scale != 0.0,
+                at_floor: if self.ln_scale <= lo { n } else { 0 },
+                at_ceiling: if self.ln_scale >= hi { n } else { 0 },
+            };
+        }
         let warm = self.entered >= self.cfg.window_n as u64;
         if !(self.cfg.enabled && warm) {
-            return QStatus { q_diag: self.q0, adapted: false, at_floor: 0, at_ceiling: 0 };
+            return QStatus { q_diag: self.q0, scale: 1.0, adapted: false, at_floor: 0, at_ceiling: 0 };
         }
         let estimate = match self.cfg.weighting {
             QWeighting::Uniform => {
@@ -174,7 +241,7 @@ impl AdaptiveQ {
                 q
             }
         });
-        QStatus { q_diag, adapted: true, at_floor, at_ceiling }
+        QStatus { q_diag, scale: 1.0, adapted: true, at_floor, at_ceiling }
     }
 }
 
@@ -183,7 +250,36 @@ mod tests {
     use super::*;
 
     fn cfg(n: usize) -> AdaptiveQConfig {
-        AdaptiveQConfig { window_n: n, ..AdaptiveQConfig::default() }
+        AdaptiveQConfig { window_n: n, method: QMethod::Paper, floor_rel: 0.01, ceil_rel: 100.0, ..AdaptiveQConfig::default() }
+    }
+
+    #[test]
+    fn nis_scale_moves_q_towards_nis_equal_to_m_and_stops_there() {
+        let q0 = StateVector::repeat(1.0);
+        let c = AdaptiveQConfig { window_n: 10, ..AdaptiveQConfig::default() };
+        // Innovations 4× too large for S (NIS/m = 4): Q must grow; then NIS/m = 1: it holds.
+        let mut a = AdaptiveQ::new(c, q0);
+        for _ in 0..100 {
+            a.push_nis(12.0, 3);
+        }
+        let grown = a.status().scale;
+        assert!(grown > 5.0 && grown < c.ceil_rel, "{grown}");
+        for _ in 0..300 {
+            a.push_nis(3.0, 3);
+        }
+        let settled = a.status().scale;
+        for _ in 0..300 {
+            a.push_nis(3.0, 3);
+        }
+        let held = a.status().scale;
+        assert!(settled >= grown && (held / settled - 1.0).abs() < 0.02, "{grown} → {settled} → {held}");
+        // Too small innovations shrink Q; the floor holds.
+        let mut a = AdaptiveQ::new(c, q0);
+        for _ in 0..100_000 {
+            a.push_nis(0.0, 3);
+        }
+        let st = a.status();
+        assert!((st.scale - c.floor_rel).abs() < 1e-9 * c.floor_rel && st.at_floor == N_X, "{st:?}");
     }
 
     #[test]

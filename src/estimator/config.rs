@@ -50,6 +50,28 @@ pub enum RateSource {
     Reported,
 }
 
+/// The form of the process noise.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum ProcessNoise {
+    /// The paper: `Q = diag(q0_diag)`, every state driven by its own independent noise.
+    /// That contradicts the model: `r_c = r_q − R_ne [x1, x2, 1]/x3` is measured to 1 cm, so
+    /// the features and the target position are one thing seen twice, and independent noise
+    /// on the features moves the image without moving the target (the r_c row then drags the
+    /// target along). Kept for the paper's adaptive-Q method and the golden test.
+    Diagonal,
+    /// The target's unknown acceleration, white with spectral density `q_a` per NED axis
+    /// (`q0_diag[6..9] / q_reference_dt_s`, m²/s³), drives its velocity, its position and —
+    /// through the same relative motion — the features: `Q = T Σ Tᵀ` with
+    /// `Σ = q_a [[dt³/3, dt²/2], [dt²/2, dt]]` (position, velocity) and
+    /// `T = [[J_f, 0], [I, 0], [0, I]]`, `J_f = ∂[x1, x2, x3]/∂r_q`. Plus independent feature
+    /// noise `feature_noise_rel × q0_diag[0..3]` for what moves the image and not the target
+    /// (errors of the camera-motion input, the shape model). `q0_diag[3..6]` is not used: a
+    /// constant-velocity target has no position noise of its own.
+    #[default]
+    Structured,
+}
+
 /// The target's shape model.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
 #[serde(rename_all = "lowercase")]
@@ -74,14 +96,35 @@ pub struct TargetConfig {
     pub width_m: f64,
     /// Vertical (m).
     pub height_m: f64,
-    /// Speed above which the box model's heading follows the estimated velocity (m/s),
-    /// once the velocity is confident.
+    /// Below this estimated horizontal speed (m/s) the target counts as standing: the box
+    /// model's heading is held and the point its next heading is measured from follows the
+    /// target.
     pub heading_min_speed_mps: f64,
+    /// The box model's heading is the direction of the target's estimated displacement over
+    /// its last `heading_baseline_m` of travel (m), not of its instantaneous velocity: the
+    /// heading is the box model's input, not a state, and velocity noise fed straight into it
+    /// moves the predicted box, which moves the velocity — a loop that lost the target on
+    /// `paper` (an 11° error at 0.8 m/s changes a car side's box area by 5%, 2.4σ). Over
+    /// 1.5 m, 3 cm of position noise is 1°; a car turning on a 20 m radius lags by 2°.
+    pub heading_baseline_m: f64,
+    /// Standard deviation of the box model's heading (deg) once it comes from the target's
+    /// travel, at least: the chord's lag in a turn and the box not being the car. The
+    /// position noise over the baseline is added to it. The box rows' R then carries the
+    /// heading's effect, `R_box += J_ψ J_ψᵀ σ_ψ²` with `J_ψ = ∂h/∂ψ` — the heading is a
+    /// parameter of h that the filter does not estimate, so its error is measurement error.
+    pub heading_std_deg: f64,
+    /// Above the speed at which the velocity's direction is known to this (deg, σ_v/speed),
+    /// the heading is the velocity's: no lag in a turn (the chord of `heading_baseline_m`
+    /// lags by half its angle, 4.5° on a 9.5-m circle).
+    pub heading_velocity_std_deg: f64,
+    /// The same before the target has moved, while its long side is assumed to face the
+    /// camera (deg).
+    pub heading_std_unknown_deg: f64,
 }
 
 impl Default for TargetConfig {
     fn default() -> Self {
-        Self { shape: Shape::Flat, length_m: 4.6, width_m: 1.8, height_m: 1.5, heading_min_speed_mps: 0.5 }
+        Self { shape: Shape::Flat, length_m: 4.6, width_m: 1.8, height_m: 1.5, heading_min_speed_mps: 0.5, heading_baseline_m: 1.5, heading_std_deg: 0.5, heading_velocity_std_deg: 3.0, heading_std_unknown_deg: 10.0 }
     }
 }
 
@@ -97,7 +140,11 @@ impl Validate for TargetConfig {
         ConfigError::positive(key, "length_m", self.length_m)?;
         ConfigError::positive(key, "width_m", self.width_m)?;
         ConfigError::positive(key, "height_m", self.height_m)?;
-        ConfigError::non_negative(key, "heading_min_speed_mps", self.heading_min_speed_mps)
+        ConfigError::non_negative(key, "heading_min_speed_mps", self.heading_min_speed_mps)?;
+        ConfigError::positive(key, "heading_baseline_m", self.heading_baseline_m)?;
+        ConfigError::in_range(key, "heading_std_deg", self.heading_std_deg, 0.0, 90.0)?;
+        ConfigError::in_range(key, "heading_velocity_std_deg", self.heading_velocity_std_deg, 0.0, 90.0)?;
+        ConfigError::in_range(key, "heading_std_unknown_deg", self.heading_std_unknown_deg, 0.0, 90.0)
     }
 }
 
@@ -152,11 +199,30 @@ pub enum QWeighting {
     Fading,
 }
 
-/// Adaptive process noise (paper eq. `Q_estimate`).
+/// How the adaptive Q is estimated.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum QMethod {
+    /// The paper (eq. `Q_estimate`): the window mean of `D_k = P_k + K ε εᵀ Kᵀ − S_pred`,
+    /// `Q* = diag(|Q̂_ii|)`, nine independent entries, applied as a diagonal Q. Each sample
+    /// is `Q_used + K(εεᵀ − S)Kᵀ`: only directions in range(K) are corrected and the rest
+    /// integrate (notes/ukf.md §3).
+    Paper,
+    /// Covariance matching on the whitened innovations: one scalar `s` scales the whole
+    /// process noise (`Q = s · Q(Q0)`, in the configured `process_noise` form), driven so that
+    /// the box rows' mean NIS equals its dimension, `E[νᵀ S⁻¹ ν] = m` — an integrator in
+    /// `ln s` on the fading mean of NIS/m. One parameter is identifiable from 3 innovation
+    /// rows; nine are not.
+    #[default]
+    NisScale,
+}
+
+/// Adaptive process noise (paper eq. `Q_estimate`, or NIS covariance matching).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct AdaptiveQConfig {
     pub enabled: bool,
+    pub method: QMethod,
     /// Window length N (accepted updates). Also the warm-up: Q0 is used until N samples
     /// have entered.
     pub window_n: usize,
@@ -167,11 +233,23 @@ pub struct AdaptiveQConfig {
     pub floor_rel: f64,
     /// Per-axis ceiling of Q*, relative to Q0.
     pub ceil_rel: f64,
+    /// `nis_scale`: gain of the integrator, `ln s += nis_gain · ln(mean NIS / m)` per box
+    /// (the mean over the fading memory `fading_b`). 0.02 at 50 Hz: a factor 100 in ≈ 5 s.
+    pub nis_gain: f64,
 }
 
 impl Default for AdaptiveQConfig {
     fn default() -> Self {
-        Self { enabled: true, window_n: 150, weighting: QWeighting::Uniform, fading_b: 0.98, floor_rel: 0.01, ceil_rel: 100.0 }
+        Self {
+            enabled: true,
+            method: QMethod::NisScale,
+            window_n: 150,
+            weighting: QWeighting::Uniform,
+            fading_b: 0.98,
+            floor_rel: 1e-4,
+            ceil_rel: 1e4,
+            nis_gain: 0.02,
+        }
     }
 }
 
@@ -183,6 +261,7 @@ impl Validate for AdaptiveQConfig {
         ConfigError::in_range(key, "fading_b", self.fading_b, 1e-6, 1.0 - 1e-9)?;
         ConfigError::positive(key, "floor_rel", self.floor_rel)?;
         ConfigError::positive(key, "ceil_rel", self.ceil_rel)?;
+        ConfigError::in_range(key, "nis_gain", self.nis_gain, 0.0, 1.0)?;
         if self.ceil_rel < self.floor_rel {
             return Err(ConfigError::new(
                 ConfigError::key(key, "ceil_rel"),
@@ -215,6 +294,22 @@ pub struct EstimatorConfig {
     pub q0_diag: [f64; 9],
     /// The step Q0 is specified for (s): 0.02 (50 Hz), the paper's.
     pub q_reference_dt_s: f64,
+    /// The form of Q built from Q0 (`diagonal`: the paper's; `structured`: see `ProcessNoise`).
+    pub process_noise: ProcessNoise,
+    /// `structured`: independent feature noise, relative to `q0_diag[0..3]`.
+    pub feature_noise_rel: f64,
+    /// Vertical acceleration spectral density relative to the horizontal (`structured`; the
+    /// target drives on the ground: its vertical motion is the terrain's).
+    pub vertical_accel_rel: f64,
+    /// After this many consecutive boxes outside the NIS gate, the filter re-initialises its
+    /// features and position from the box (keeping its velocity): a prediction that drifted
+    /// in a blackout would otherwise reject every box that could correct it. 0: never.
+    pub reinit_after_rejected: u32,
+    /// Fuse the camera position on steps without a box (the paper's "may still fuse r_c").
+    /// On by default (a coasting filter whose features are not tied to r_c can go non-finite
+    /// in a 10-s coast); the scenarios turn it off: see `tracker.rs` (`advance`) for why it
+    /// harms a coasting filter over a 2–3 s blackout.
+    pub coast_fuse_rc: bool,
     pub sigma: SigmaConfig,
     pub adaptive_q: AdaptiveQConfig,
     pub target: TargetConfig,
@@ -249,6 +344,11 @@ impl Default for EstimatorConfig {
             r_diag: [20.0, 20.0, 500.0, 1e-4, 1e-4, 1e-4],
             q0_diag: [0.08e-2, 0.08e-2, 0.02e-2, 5e-2, 5e-2, 5e-2, 1e-2, 1e-2, 1e-2],
             q_reference_dt_s: 0.02,
+            process_noise: ProcessNoise::Structured,
+            feature_noise_rel: 1e-3,
+            vertical_accel_rel: 0.01,
+            reinit_after_rejected: 10,
+            coast_fuse_rc: true,
             sigma: SigmaConfig::default(),
             adaptive_q: AdaptiveQConfig::default(),
             target: TargetConfig::default(),
@@ -264,6 +364,22 @@ impl Default for EstimatorConfig {
     }
 }
 
+impl EstimatorConfig {
+    /// The paper's filter exactly: diagonal Q, the paper's windowed adaptive Q, the camera
+    /// position fused on every step, no re-initialisation after rejected boxes (what the
+    /// filterpy golden test replays).
+    pub fn paper() -> Self {
+        let mut c = Self::default();
+        c.process_noise = ProcessNoise::Diagonal;
+        c.adaptive_q.method = QMethod::Paper;
+        c.adaptive_q.floor_rel = 0.01;
+        c.adaptive_q.ceil_rel = 100.0;
+        c.coast_fuse_rc = true;
+        c.reinit_after_rejected = 0;
+        c
+    }
+}
+
 impl Validate for EstimatorConfig {
     fn validate(&self, key: &str) -> Result<(), ConfigError> {
         ConfigError::positive(key, "edge_noise_px", self.edge_noise_px)?;
@@ -274,6 +390,8 @@ impl Validate for EstimatorConfig {
             ConfigError::positive(key, &format!("q0_diag[{i}]"), *q)?;
         }
         ConfigError::positive(key, "q_reference_dt_s", self.q_reference_dt_s)?;
+        ConfigError::non_negative(key, "feature_noise_rel", self.feature_noise_rel)?;
+        ConfigError::non_negative(key, "vertical_accel_rel", self.vertical_accel_rel)?;
         self.sigma.validate(&ConfigError::key(key, "sigma"))?;
         self.adaptive_q.validate(&ConfigError::key(key, "adaptive_q"))?;
         self.target.validate(&ConfigError::key(key, "target"))?;

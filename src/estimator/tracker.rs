@@ -10,7 +10,7 @@ use nalgebra::{Matrix3, Rotation3, SMatrix, SVector, Vector3};
 use serde::Serialize;
 
 use super::adaptive_q::AdaptiveQ;
-use super::config::{AreaMeasurement, AreaNoise, EstimatorConfig, RateSource, Shape};
+use super::config::{AreaMeasurement, AreaNoise, EstimatorConfig, ProcessNoise, QMethod, RateSource, Shape};
 use super::idx::{POS, VEL, X1, X2, X3};
 use super::target::{
     context, derolled_extents, image_roll_rad, initial_features, position_jacobian, BoxMeasurement, CameraMotion,
@@ -42,6 +42,10 @@ pub enum ResetReason {
     Coast { since_box_s: f64 },
     /// A Cholesky failed even with jitter, or a model went non-finite.
     Numerical { error: &'static str },
+    /// `boxes` consecutive boxes fell outside the NIS gate: the prediction had drifted (after
+    /// a blackout, typically). Features and position restart from the box; the velocity is
+    /// kept.
+    Rejected { boxes: u32 },
 }
 
 /// What a step did with its measurement.
@@ -117,6 +121,8 @@ pub struct Counters {
     pub resets_gap: u64,
     pub resets_coast: u64,
     pub resets_numerical: u64,
+    /// Re-initialisations from a box after `reinit_after_rejected` consecutive rejections.
+    pub reinit_rejected: u64,
     /// Cholesky factorisations that needed jitter.
     pub cholesky_jitter: u64,
     /// Samples that entered the adaptive-Q window.
@@ -140,10 +146,17 @@ struct Track {
     pose: Pose,
     /// NED yaw of the target's length axis (box model).
     heading_rad: f64,
+    /// Whether the heading has come from the target's travel yet.
     heading_from_velocity: bool,
+    /// Horizontal NED position the next heading is measured from (box model).
+    heading_anchor: Vector3<f64>,
+    /// Standard deviation of the heading (rad).
+    heading_std_rad: f64,
     t_last_box_s: f64,
     /// Q per reference step in use.
     q_diag: StateVector,
+    /// Consecutive boxes outside the NIS gate.
+    rejected_in_row: u32,
 }
 
 /// Result of advancing a track by one step (nothing committed yet).
@@ -237,7 +250,13 @@ impl TargetEstimator {
             return Ok(self.start(pose, None, Some(ResetReason::Coast { since_box_s })));
         }
         match self.advance(&track, &pose, meas.as_ref()) {
-            Ok(adv) => Ok(self.commit(adv, dt_s)),
+            Ok(adv) => {
+                let k = self.cfg.reinit_after_rejected;
+                match meas {
+                    Some(m) if k > 0 && adv.track.rejected_in_row >= k => Ok(self.reinit_from_box(&adv, &pose, &m)),
+                    _ => Ok(self.commit(adv, dt_s)),
+                }
+            }
             Err(e) => {
                 self.counters.resets_numerical += 1;
                 let reason = ResetReason::Numerical { error: ukf_error_name(e) };
@@ -261,7 +280,33 @@ impl TargetEstimator {
         let (pred, _) = self.predict(&track, &pose, &q.q_diag).ok()?;
         let ctx = self.context(&pose, track.heading_rad);
         let mp = self.ukf.predict_measurement(&pred.belief, &FullMeasurement(&ctx)).ok()?;
-        mp.rows(BOX_IDX).nis(&m.z, &Matrix3::from_diagonal(&m.r_diag)).ok()
+        let R_box = self.box_noise(&track, &pose, &pred.belief.x, &m);
+        mp.rows(BOX_IDX).nis(&m.z, &R_box).ok()
+    }
+
+    /// The box rows' noise: the detector's (`BoxMeasurement::r_diag`) plus, for the box model,
+    /// what the heading's uncertainty does to the predicted box, `J_ψ J_ψᵀ σ_ψ²` (central
+    /// difference at the predicted mean; see `TargetConfig::heading_std_deg`).
+    fn box_noise(&self, track: &Track, pose: &Pose, x: &StateVector, m: &BoxMeasurement) -> Matrix3<f64> {
+        let mut R = Matrix3::from_diagonal(&m.r_diag);
+        if self.cfg.target.shape == Shape::Box {
+            let sigma = self.heading_std_rad(track);
+            if sigma > 0.0 {
+                const D: f64 = 0.01;
+                let hp = self.context(pose, track.heading_rad + D).box_rows(x);
+                let hm = self.context(pose, track.heading_rad - D).box_rows(x);
+                let J = (hp - hm) / (2.0 * D);
+                if J.iter().all(|v| v.is_finite()) {
+                    R += J * J.transpose() * (sigma * sigma);
+                }
+            }
+        }
+        R
+    }
+
+    /// The box model heading's standard deviation (rad).
+    fn heading_std_rad(&self, track: &Track) -> f64 {
+        track.heading_std_rad
     }
 
     /// The current estimate (`None` until initialised).
@@ -392,8 +437,44 @@ impl TargetEstimator {
             return Ok((Prediction { belief: track.belief, spread: track.belief.P, jittered: false }, motion));
         }
         let f = TargetProcess::new(&motion, dt);
-        let Q = StateCovariance::from_diagonal(&(q_ref * (dt / self.cfg.q_reference_dt_s)));
+        let Q = self.process_noise(&track.belief.x, motion.R_ne0.matrix(), q_ref, dt);
         Ok((self.ukf.predict(&track.belief, &f, &Q)?, motion))
+    }
+
+    /// The process noise over `dt` from `q_ref` (per reference step), in the configured form
+    /// (config `ProcessNoise`). The paper's adaptive method estimates nine independent
+    /// variances and so always applies them as a diagonal.
+    fn process_noise(&self, x: &StateVector, R_ne: &Matrix3<f64>, q_ref: &StateVector, dt: f64) -> StateCovariance {
+        let per_ref = dt / self.cfg.q_reference_dt_s;
+        let diagonal = self.cfg.process_noise == ProcessNoise::Diagonal || self.adaptive.method() == Some(QMethod::Paper);
+        if diagonal {
+            return StateCovariance::from_diagonal(&(q_ref * per_ref));
+        }
+        // White acceleration of spectral density q_a (m²/s³) per NED axis.
+        let q_a = Vector3::new(q_ref[VEL], q_ref[VEL + 1], q_ref[VEL + 2] * self.cfg.vertical_accel_rel) / self.cfg.q_reference_dt_s;
+        let A = Matrix3::from_diagonal(&q_a);
+        let Q_pp = A * (dt * dt * dt / 3.0);
+        let Q_pv = A * (dt * dt / 2.0);
+        let Q_vv = A * dt;
+        // J_f = ∂[x1, x2, x3]/∂r_q: the features of p_e = R_neᵀ (r_q − r_c).
+        let (x1, x2, x3) = (x[X1], x[X2], x[X3]);
+        let J = Matrix3::new(1.0, 0.0, -x1, 0.0, 1.0, -x2, 0.0, 0.0, -x3) * (x3 * R_ne.transpose());
+        let Q_fp = J * Q_pp;
+        let mut Q = StateCovariance::zeros();
+        let feature = Matrix3::from_diagonal(&Vector3::new(q_ref[X1], q_ref[X2], q_ref[X3])) * (self.cfg.feature_noise_rel * per_ref);
+        Q.fixed_view_mut::<3, 3>(X1, X1).copy_from(&(Q_fp * J.transpose() + feature));
+        Q.fixed_view_mut::<3, 3>(X1, POS).copy_from(&Q_fp);
+        Q.fixed_view_mut::<3, 3>(X1, VEL).copy_from(&(J * Q_pv));
+        Q.fixed_view_mut::<3, 3>(POS, POS).copy_from(&Q_pp);
+        Q.fixed_view_mut::<3, 3>(POS, VEL).copy_from(&Q_pv);
+        Q.fixed_view_mut::<3, 3>(VEL, VEL).copy_from(&Q_vv);
+        // The lower blocks mirror the upper ones.
+        for i in 0..N_X {
+            for j in 0..i {
+                Q[(i, j)] = Q[(j, i)];
+            }
+        }
+        Q
     }
 
     fn r_rc(&self) -> Matrix3<f64> {
@@ -409,14 +490,15 @@ impl TargetEstimator {
         let jitters = pred.jittered as u64 + mp.jittered as u64;
         let r_c = pose.kin.r_c_ned_m;
         let R_rc = self.r_rc();
-        let r_box = meas.map_or(Vector3::new(self.cfg.r_diag[0], self.cfg.r_diag[1], self.cfg.r_diag[2]), |m| m.r_diag);
+        let R_box = match meas {
+            Some(m) => self.box_noise(track, pose, &pred.belief.x, m),
+            None => Matrix3::from_diagonal(&Vector3::new(self.cfg.r_diag[0], self.cfg.r_diag[1], self.cfg.r_diag[2])),
+        };
         let mut R_full = SMatrix::<f64, Z_ROWS, Z_ROWS>::zeros();
-        for i in 0..3 {
-            R_full[(i, i)] = r_box[i];
-            R_full[(i + 3, i + 3)] = R_rc[(i, i)];
-        }
+        R_full.fixed_view_mut::<3, 3>(0, 0).copy_from(&R_box);
+        R_full.fixed_view_mut::<3, 3>(3, 3).copy_from(&R_rc);
         let box_nis = match meas {
-            Some(m) => Some(mp.rows(BOX_IDX).nis(&m.z, &Matrix3::from_diagonal(&m.r_diag))?),
+            Some(m) => Some(mp.rows(BOX_IDX).nis(&m.z, &R_box)?),
             None => None,
         };
         let (belief, fusion, delta_x, nu_box) = match (meas, box_nis) {
@@ -427,13 +509,24 @@ impl TargetEstimator {
                 (c.belief, Fusion::Fused { nis }, Some(c.K * c.innovation), Some(nu_box))
             }
             (m, nis) => {
-                let c = self.ukf.correct(&pred.belief, &mp.rows(RC_IDX), &r_c, &R_rc)?;
+                // Without a box, the camera position says nothing about the target that the
+                // prediction does not already hold (r_c = r_q − R p is the model's own
+                // constraint, and r_c is measured to 1 cm), but with a coasting covariance
+                // the unscented mean of the 1/x3 in r_c is biased, and fusing it to 1 cm
+                // "corrects" the velocity with that bias: measured on `occlusions`, the
+                // velocity ran away within a 2-s blackout. So by default a box-less step only
+                // predicts (`coast_fuse_rc`).
+                let c = if self.cfg.coast_fuse_rc {
+                    self.ukf.correct(&pred.belief, &mp.rows(RC_IDX), &r_c, &R_rc)?.belief
+                } else {
+                    pred.belief
+                };
                 let nu_box = m.map(|m| m.z - Vector3::new(mp.z[0], mp.z[1], mp.z[2]));
                 let fusion = match nis {
                     Some(nis) => Fusion::BoxRejected { nis },
                     None => Fusion::CameraOnly,
                 };
-                (c.belief, fusion, None, nu_box)
+                (c, fusion, None, nu_box)
             }
         };
         // D_k = P_k + K ε εᵀ Kᵀ − S_pred (diagonal), per reference step; only from steps
@@ -446,11 +539,19 @@ impl TargetEstimator {
             _ => None,
         };
         let fused_box = matches!(fusion, Fusion::Fused { .. });
+        let rejected_in_row = match fusion {
+            Fusion::Fused { .. } => 0,
+            Fusion::BoxRejected { .. } => track.rejected_in_row + 1,
+            _ => track.rejected_in_row,
+        };
         let mut next = Track {
+            rejected_in_row,
             belief,
             pose: *pose,
             heading_rad: track.heading_rad,
             heading_from_velocity: track.heading_from_velocity,
+            heading_anchor: track.heading_anchor,
+            heading_std_rad: track.heading_std_rad,
             t_last_box_s: if fused_box { pose.t_s } else { track.t_last_box_s },
             q_diag: q.q_diag,
         };
@@ -483,6 +584,9 @@ impl TargetEstimator {
         if let Some(d) = adv.q_sample {
             self.adaptive.push(&d);
             c.q_samples += 1;
+        }
+        if let Fusion::Fused { nis } | Fusion::BoxRejected { nis } = adv.fusion {
+            self.adaptive.push_nis(nis, BOX_IDX.len());
         }
         self.track = Some(adv.track);
         StepReport {
@@ -553,22 +657,81 @@ impl TargetEstimator {
             pose: *pose,
             heading_rad,
             heading_from_velocity: false,
+            heading_anchor: Vector3::new(r_q.x, r_q.y, 0.0),
+            heading_std_rad: self.cfg.target.heading_std_unknown_deg.to_radians(),
             t_last_box_s: pose.t_s,
-            q_diag: *self.adaptive.q0(),
+            q_diag: self.adaptive.status().q_diag,
+            rejected_in_row: 0,
         })
     }
 
-    /// The box model's heading: the velocity's once it is confident and fast enough; until
-    /// then, the long side faces the camera.
+    /// After `reinit_after_rejected` consecutive rejected boxes: features and position from
+    /// this box, velocity (and the box model's heading) kept from the drifted track — a
+    /// blackout loses where the target is, not how it moves.
+    fn reinit_from_box(&mut self, adv: &Advance, pose: &Pose, m: &BoxMeasurement) -> StepReport {
+        let boxes = adv.track.rejected_in_row;
+        self.counters.reinit_rejected += 1;
+        let reason = Some(ResetReason::Rejected { boxes });
+        let Some(mut track) = self.initial_track(pose, m) else {
+            // The box cannot start a track: keep the prediction.
+            let mut adv_track = adv.track;
+            adv_track.rejected_in_row = 0;
+            self.track = Some(adv_track);
+            return StepReport { t_s: pose.t_s, dt_s: 0.0, fusion: adv.fusion, innovation: Some(adv.innovation), q_adapted: adv.q_adapted, inputs: Some(adv.inputs) };
+        };
+        let old = &adv.track.belief;
+        track.belief.x.fixed_rows_mut::<3>(VEL).copy_from(&old.x.fixed_rows::<3>(VEL));
+        track.belief.P.fixed_view_mut::<3, 3>(VEL, VEL).copy_from(&old.P.fixed_view::<3, 3>(VEL, VEL));
+        if adv.track.heading_from_velocity {
+            track.heading_rad = adv.track.heading_rad;
+            track.heading_std_rad = adv.track.heading_std_rad;
+            track.heading_from_velocity = true;
+        }
+        // The heading is measured afresh from where the target was found.
+        self.track = Some(track);
+        self.counters.initialisations += 1;
+        StepReport { t_s: pose.t_s, dt_s: 0.0, fusion: Fusion::Initialised { after_reset: reason }, innovation: None, q_adapted: adv.q_adapted, inputs: None }
+    }
+
+    /// The box model's heading and its standard deviation. Three regimes:
+    /// - moving fast enough that the velocity's direction is known to `heading_velocity_std_deg`
+    ///   (speed ≥ σ_v / that): the velocity's direction, σ_ψ = σ_v / speed — no lag in a turn;
+    /// - moving, but slowly: the direction of the estimated horizontal displacement over the
+    ///   last `heading_baseline_m` of travel (`TargetConfig::heading_baseline_m`);
+    /// - standing (speed below `heading_min_speed_mps`): the last heading is held and the
+    ///   chord's anchor follows the target. A stopped car keeps the heading it stopped with: its
+    ///   velocity is noise around zero, whose direction says nothing.
+    /// Before the target has moved, its long side faces the camera. A box turned by π is the
+    /// same box, so a reversing target needs nothing special.
     fn update_heading(&self, t: &mut Track) {
+        let tc = &self.cfg.target;
         let x = &t.belief.x;
+        let r = Vector3::new(x[POS], x[POS + 1], 0.0);
         let v = Vector3::new(x[VEL], x[VEL + 1], 0.0);
-        if horizontal_velocity_std(&t.belief.P) < self.cfg.velocity_confident_std_mps && v.norm() > self.cfg.target.heading_min_speed_mps {
+        let speed = v.norm();
+        let sigma_v = horizontal_velocity_std(&t.belief.P);
+        let d = r - t.heading_anchor;
+        let floor = tc.heading_std_deg.to_radians();
+        if speed < tc.heading_min_speed_mps {
+            t.heading_anchor = r;
+        } else if sigma_v < speed * tc.heading_velocity_std_deg.to_radians() {
             t.heading_rad = v.y.atan2(v.x);
             t.heading_from_velocity = true;
-        } else if !t.heading_from_velocity {
+            t.heading_std_rad = floor.hypot(sigma_v / speed);
+            t.heading_anchor = r;
+        } else if d.norm() >= tc.heading_baseline_m {
+            t.heading_rad = d.y.atan2(d.x);
+            t.heading_from_velocity = true;
+            let P = &t.belief.P;
+            // Both ends of the chord carry the horizontal position error.
+            let pos_var = 0.5 * (P[(POS, POS)] + P[(POS + 1, POS + 1)]);
+            t.heading_std_rad = floor.hypot((2.0 * pos_var.max(0.0)).sqrt() / tc.heading_baseline_m);
+            t.heading_anchor = r;
+        }
+        if !t.heading_from_velocity {
             let ray = Vector3::new(x[POS], x[POS + 1], x[POS + 2]) - t.pose.kin.r_c_ned_m;
             t.heading_rad = facing_heading(&ray);
+            t.heading_std_rad = tc.heading_std_unknown_deg.to_radians();
         }
     }
 }

@@ -24,7 +24,7 @@ use crate::controller::{ControllerConfig, DofSet, Envelope, EnvelopeConfig, Ibvs
 use crate::estimator::config::Shape;
 use crate::estimator::{EstimatorConfig, Fusion, TargetEstimator};
 use crate::geometry::Frame;
-use crate::sim::metrics::{nees_world, summarise, Metrics, Sample};
+use crate::sim::metrics::{nees_block, nees_world, summarise, true_state, Metrics, Sample};
 use crate::sim::scenario::Scenario;
 use crate::sim::vehicle::Multirotor;
 use crate::sim::world::{CameraPose, Detector, TargetBody};
@@ -154,6 +154,7 @@ pub fn run(scenario: &Scenario, variant: &Variant, progress: &mut dyn FnMut(f64)
     // Altitude and geofence are relative to the ground under the start point.
     let home_ned_m = Vector3::new(start[0], start[1], ground_d);
     let d_des_m = setup.desired_distance_m();
+    let flat_half_width_m = (setup.estimator.target.shape == Shape::Flat).then_some(0.5 * setup.estimator.target.width_m);
 
     let rates = &scenario.rates;
     let dt_s = 1.0 / rates.control_hz;
@@ -187,6 +188,7 @@ pub fn run(scenario: &Scenario, variant: &Variant, progress: &mut dyn FnMut(f64)
             None => (envelope.hold(&vs, home_ned_m, dt_s).setpoint, None),
         };
         let true_box = detection.and_then(|d| d.true_box);
+        let truth = est.and_then(|e| true_state(&e, &target.centre_ned_m, &target.v_ned_mps, &cam.r_c_ned_m, flat_half_width_m).map(|x| (e, x)));
         samples.push(Sample {
             t_s,
             is_frame,
@@ -200,7 +202,9 @@ pub fn run(scenario: &Scenario, variant: &Variant, progress: &mut dyn FnMut(f64)
             r_c_ned_m: cam.r_c_ned_m,
             est_r_ned_m: est.map(|e| e.r_q_ned_m),
             est_v_ned_mps: est.map(|e| e.v_q_ned_mps),
-            nees: est.and_then(|e| nees_world(&e, &target.centre_ned_m, &target.v_ned_mps)),
+            nees: truth.and_then(|(e, x)| nees_world(&e, &x)),
+            nees9: truth.and_then(|(e, x)| nees_block::<9>(&e, &x, 0)),
+            nees_feat: truth.and_then(|(e, x)| nees_block::<3>(&e, &x, 0)),
             nis,
             setpoint,
             psi_rad,
@@ -217,7 +221,7 @@ pub fn run(scenario: &Scenario, variant: &Variant, progress: &mut dyn FnMut(f64)
     let occlusions = detector.occlusions().to_vec();
     let mut metrics = summarise(&samples, scenario.metrics.settle_s, &occlusions);
     let c = estimator.counters();
-    metrics.estimator_resets = c.resets_gap + c.resets_coast + c.resets_numerical;
+    metrics.estimator_resets = c.resets_gap + c.resets_coast + c.resets_numerical + c.reinit_rejected;
     metrics.scenario = scenario.name.clone();
     metrics.seed = setup.seed;
     metrics.wall_s = wall.elapsed().as_secs_f64();

@@ -25,10 +25,14 @@
 //!   the box model).
 //! - `anees`: the time average over counted frames of the NEES of the world-frame block of
 //!   the state, target centre position and velocity (n = 6), `ε = x̃ᵀ P⁻¹ x̃` with `P` the
-//!   corresponding 6×6 block of the filter's covariance. One run's time average has no exact
+//!   corresponding 6×6 block of the filter's covariance (the reference point is the centre for
+//!   the box model, the near side's centre for the flat one: what `x[3..6]` estimates). One run's time average has no exact
 //!   χ² band (its errors are autocorrelated); over M seeds the per-frame average of ε is
 //!   χ²(6M)/M, whose 95% band `anees_band(M)` gives. `nees_out_pct`: percentage of frames
 //!   whose ε lies outside the per-step two-sided 95% band of χ²(6) ([1.237, 14.449]).
+//! - `anees9`, `anees_feat`: the same for the whole state (n = 9, band χ²(9M)/M) and for the
+//!   features `[x1, x2, x3]` (n = 3), the truth being the features of the true reference point
+//!   in the estimate's own frame (`Estimate::R_ne`) from the true camera position.
 //! - `nis_out_pct`: percentage of box updates whose NIS (the estimator's normalised
 //!   innovation squared over its box rows, m as reported) lies outside the two-sided 95% band
 //!   of χ²(m); 5% is what a consistent filter gives. `nis_mean` is their average (expect m).
@@ -64,6 +68,10 @@ pub struct Sample {
     pub est_v_ned_mps: Option<Vector3<f64>>,
     /// NEES of the world block (n = 6), when there is an estimate.
     pub nees: Option<f64>,
+    /// NEES of the whole state (n = 9) and of its feature block (n = 3), against the true
+    /// features of the state's reference point in the estimator frame.
+    pub nees9: Option<f64>,
+    pub nees_feat: Option<f64>,
     /// NIS and its dimension, on ticks with a box update.
     pub nis: Option<(f64, usize)>,
     pub setpoint: Setpoint,
@@ -95,16 +103,45 @@ impl Sample {
     }
 }
 
-/// NEES of the world-frame block (target centre, velocity; n = 6) of an estimate against
-/// the truth. `None` if the block is not invertible.
-pub fn nees_world(est: &Estimate, truth_centre_ned_m: &Vector3<f64>, truth_v_ned_mps: &Vector3<f64>) -> Option<f64> {
-    let mut err = SVector::<f64, 6>::zeros();
-    err.fixed_rows_mut::<3>(0).copy_from(&(est.r_q_ned_m - truth_centre_ned_m));
-    err.fixed_rows_mut::<3>(3).copy_from(&(est.v_q_ned_mps - truth_v_ned_mps));
-    let P: SMatrix<f64, 6, 6> = est.P.fixed_view::<6, 6>(idx::POS, idx::POS).into_owned();
+/// The true state the filter estimates: the features of its reference point in the
+/// estimator frame, the reference point (NED) and the velocity. The reference point is the
+/// target's centre for the box model and the centre of the side the camera sees for the flat
+/// one (half a width back along the horizontal ray from the camera to the centre, as
+/// `TargetEstimator::estimate` maps it).
+pub fn true_state(est: &Estimate, truth_centre_ned_m: &Vector3<f64>, truth_v_ned_mps: &Vector3<f64>, r_c_ned_m: &Vector3<f64>, flat_half_width_m: Option<f64>) -> Option<SVector<f64, 9>> {
+    let mut r_ref = *truth_centre_ned_m;
+    if let Some(hw) = flat_half_width_m {
+        let ray = truth_centre_ned_m - r_c_ned_m;
+        let horizontal = Vector3::new(ray.x, ray.y, 0.0);
+        let n = horizontal.norm();
+        if n > 1e-6 {
+            r_ref -= horizontal * (hw / n);
+        }
+    }
+    let p_e = est.R_ne.inverse() * (r_ref - r_c_ned_m);
+    if !(p_e.z > 1e-6) {
+        return None;
+    }
+    let mut x = SVector::<f64, 9>::zeros();
+    x.fixed_rows_mut::<3>(idx::X1).copy_from(&Vector3::new(p_e.x / p_e.z, p_e.y / p_e.z, 1.0 / p_e.z));
+    x.fixed_rows_mut::<3>(idx::POS).copy_from(&r_ref);
+    x.fixed_rows_mut::<3>(idx::VEL).copy_from(truth_v_ned_mps);
+    Some(x)
+}
+
+/// NEES `x̃ᵀ P⁻¹ x̃` of the `D` states from `start` (the matching block of `P`). `None` if the
+/// block is not invertible.
+pub fn nees_block<const D: usize>(est: &Estimate, truth: &SVector<f64, 9>, start: usize) -> Option<f64> {
+    let err: SVector<f64, D> = (est.x - truth).fixed_rows::<D>(start).into_owned();
+    let P: SMatrix<f64, D, D> = est.P.fixed_view::<D, D>(start, start).into_owned();
     let chol = P.cholesky()?;
     let e = err.dot(&chol.solve(&err));
     e.is_finite().then_some(e)
+}
+
+/// NEES of the world-frame block (target reference point, velocity; n = 6).
+pub fn nees_world(est: &Estimate, truth: &SVector<f64, 9>) -> Option<f64> {
+    nees_block::<6>(est, truth, idx::POS)
 }
 
 /// Two-sided 95% band of χ²(dof): exact quantiles (scipy) up to 9 dof, Wilson–Hilferty above
@@ -132,8 +169,13 @@ pub fn chi2_band_95(dof: usize) -> (f64, f64) {
 
 /// The 95% band of an ANEES (n = 6) averaged over `runs` independent runs: χ²(6M)/M.
 pub fn anees_band(runs: usize) -> (f64, f64) {
+    anees_band_n(6, runs)
+}
+
+/// The 95% band of an ANEES of `n` states averaged over `runs` runs: χ²(nM)/M.
+pub fn anees_band_n(n: usize, runs: usize) -> (f64, f64) {
     let m = runs.max(1);
-    let (lo, hi) = chi2_band_95(6 * m);
+    let (lo, hi) = chi2_band_95(n * m);
     (lo / m as f64, hi / m as f64)
 }
 
@@ -150,6 +192,9 @@ pub struct Metrics {
     pub dist_err_rms: f64,
     pub anees: f64,
     pub nees_out_pct: f64,
+    /// Time mean of the NEES of the whole state (n = 9) and of the feature block (n = 3).
+    pub anees9: f64,
+    pub anees_feat: f64,
     pub nis_mean: f64,
     pub nis_out_pct: f64,
     /// Percentage of counted frames with a box reported by the detector.
@@ -228,6 +273,8 @@ pub fn summarise(samples: &[Sample], settle_s: f64, occlusions: &[(f64, f64)]) -
         dist_err_rms: mean(counted.iter().map(|s| (s.true_distance_m() - s.d_des_m).powi(2))).sqrt(),
         anees: mean(nees.iter().copied()),
         nees_out_pct: pct(nees.iter().filter(|&&e| e < nees_lo || e > nees_hi).count(), nees.len()),
+        anees9: mean(counted.iter().filter_map(|s| s.nees9)),
+        anees_feat: mean(counted.iter().filter_map(|s| s.nees_feat)),
         nis_mean: mean(nis.iter().map(|(v, _)| *v)),
         nis_out_pct: pct(nis_out.count(), nis.len()),
         detected_pct: pct(counted.iter().filter(|s| s.bbox.is_some()).count(), counted.len()),
