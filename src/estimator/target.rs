@@ -100,6 +100,19 @@ impl TargetProcess {
 }
 
 impl ProcessModel<N_X> for TargetProcess {
+    /// `r_q += v_q dt`, `v_q` constant: the rows from the position on are linear.
+    const AFFINE_FROM: usize = POS;
+
+    fn linear(&self, dx: &StateVector) -> StateVector {
+        let T = self.h_s * self.substeps as f64;
+        let mut y = StateVector::zeros();
+        for i in 0..3 {
+            y[POS + i] = dx[POS + i] + T * dx[VEL + i];
+            y[VEL + i] = dx[VEL + i];
+        }
+        y
+    }
+
     fn propagate(&self, x0: &StateVector) -> StateVector {
         let h = self.h_s;
         let v_q = x0.fixed_rows::<3>(VEL).into_owned();
@@ -247,6 +260,14 @@ impl MeasurementContext {
 pub struct FullMeasurement<'a>(pub &'a MeasurementContext);
 
 impl MeasurementModel<N_X, Z_ROWS> for FullMeasurement<'_> {
+    /// The box depends on the features only, the camera position on the features and,
+    /// with coefficient 1, on the target's position.
+    const AFFINE_FROM: usize = POS;
+
+    fn linear(&self, dx: &StateVector) -> SVector<f64, Z_ROWS> {
+        SVector::<f64, Z_ROWS>::from([0.0, 0.0, 0.0, dx[POS], dx[POS + 1], dx[POS + 2]])
+    }
+
     fn measure(&self, x: &StateVector) -> SVector<f64, Z_ROWS> {
         let b = self.0.box_rows(x);
         let r = self.0.camera_position(x);
@@ -414,6 +435,35 @@ mod tests {
         // The level x axis appears at −roll in the real image... or +roll, as defined:
         let phi = image_roll_rad(&R_ec);
         assert!((phi.abs() - roll).abs() < 1e-12, "{phi}");
+    }
+
+    /// What `ukf` relies on: the rows (process) and states (measurement) declared affine are,
+    /// with `linear` as their linear part.
+    #[test]
+    fn the_declared_affine_parts_are_affine_with_the_given_linear_part() {
+        let motion = CameraMotion {
+            R_ne0: Rotation3::new(Vector3::new(0.3, -0.2, 1.1)),
+            w_e_radps: Vector3::new(0.2, -0.4, 0.3),
+            v_c_ned_mps: Vector3::new(1.0, -2.0, 0.5),
+        };
+        let x = StateVector::from([0.1, -0.05, 0.15, 3.0, -4.0, 1.0, 1.5, -0.5, 0.2]);
+        let dx = StateVector::from([0.02, 0.01, -0.01, 0.3, -0.2, 0.1, 0.4, 0.3, -0.2]);
+        for dt in [0.02, 0.13] {
+            let f = TargetProcess::new(&motion, dt);
+            let diff = f.propagate(&(x + dx)) - f.propagate(&x);
+            let lin = f.linear(&dx);
+            assert!((diff.rows(POS, 6) - lin.rows(POS, 6)).norm() < 1e-12, "{diff} {lin}");
+        }
+        let target = TargetConfig { shape: Shape::Box, ..TargetConfig::default() };
+        let R_ne = *motion.R_ne0.matrix();
+        for shape in [ShapeGeometry::Flat { area_m2: 6.9 }, ShapeGeometry::new(&target, 0.4, &R_ne, &Matrix3::identity())] {
+            let ctx = context(&Intrinsics::default(), &R_ne, AreaMeasurement::Area, 1e-3, shape);
+            let h = FullMeasurement(&ctx);
+            let mut tail = dx;
+            tail.rows_mut(0, POS).fill(0.0);
+            let diff = h.measure(&(x + tail)) - h.measure(&x);
+            assert!((diff - h.linear(&tail)).norm() < 1e-12, "{diff}");
+        }
     }
 
     #[test]

@@ -36,13 +36,39 @@ pub enum UkfError {
 }
 
 /// A process model: one state → the state after the interval the model was built for.
+///
+/// Rows `AFFINE_FROM..N` of `propagate` may be declared affine in the state (`F x + c`, the
+/// same `F` and `c` for every state): the unscented transform of an affine map is exact, so
+/// the predict takes their moments in closed form from the sigma points' square root and
+/// `linear` (`F dx`) instead of from the propagated points. The result is the same transform
+/// (to rounding); only rows `..AFFINE_FROM` of `propagate` are read at the sigma points.
 pub trait ProcessModel<const N: usize> {
+    /// First affine row (`N`, the default: none).
+    const AFFINE_FROM: usize = N;
     fn propagate(&self, x: &SVector<f64, N>) -> SVector<f64, N>;
+    /// `F dx` in rows `AFFINE_FROM..` (the other rows are ignored). The default differences
+    /// `propagate`, which is exact for affine rows; a model overrides it for speed.
+    fn linear(&self, dx: &SVector<f64, N>) -> SVector<f64, N> {
+        self.propagate(dx) - self.propagate(&SVector::zeros())
+    }
 }
 
 /// A measurement model with `M` rows.
+///
+/// The model may declare that the states `AFFINE_FROM..N` enter it affinely with a constant
+/// coefficient, `h(x) = g(x[..AFFINE_FROM]) + H x[AFFINE_FROM..]`. The sigma points drawn
+/// from the lower Cholesky factor's columns `k ≥ AFFINE_FROM` leave the states
+/// `..AFFINE_FROM` at the mean, so `h` there is `h(x̄) ± H L_k` exactly and is not evaluated:
+/// `h` is called at `2 AFFINE_FROM + 1` points instead of `2N + 1`.
 pub trait MeasurementModel<const N: usize, const M: usize> {
+    /// First state that enters affinely (`N`, the default: none).
+    const AFFINE_FROM: usize = N;
     fn measure(&self, x: &SVector<f64, N>) -> SVector<f64, M>;
+    /// `H dx` for a `dx` that is zero in the states `..AFFINE_FROM`. The default differences
+    /// `measure`, which is exact for such a model; a model overrides it for speed.
+    fn linear(&self, dx: &SVector<f64, N>) -> SVector<f64, M> {
+        self.measure(dx) - self.measure(&SVector::zeros())
+    }
 }
 
 /// A Gaussian belief: mean and covariance.
@@ -97,8 +123,8 @@ impl<const N: usize, const M: usize> MeasurementPrediction<N, M> {
     pub fn nis(&self, z: &SVector<f64, M>, R: &SMatrix<f64, M, M>) -> Result<f64, UkfError> {
         let S = self.Pzz + R;
         let l = cholesky(&S).ok_or(UkfError::InnovationNotPositiveDefinite)?;
-        let nu = z - self.z;
-        let nis = nu.dot(&cholesky_solve(&l, &nu));
+        let e = forward_solve(&l, &(z - self.z));
+        let nis = e.dot(&e);
         if nis.is_finite() { Ok(nis) } else { Err(UkfError::NonFinite) }
     }
 }
@@ -116,12 +142,60 @@ pub struct Correction<const N: usize, const M: usize> {
     pub nis: f64,
 }
 
-/// Sigma points and the scaled square root they were drawn with.
-struct SigmaSet<const N: usize, const L: usize> {
-    points: SMatrix<f64, N, L>,
+/// The scaled square root of a belief's covariance. The sigma points are `x`, `x + S_k` and
+/// `x − S_k`, `S_k` the columns of `S`; `S` is lower triangular, so `S_k` is zero above row
+/// `k` (what lets an affine tail of a measurement model go unevaluated).
+struct SigmaRoot<const N: usize> {
+    x: SVector<f64, N>,
     /// Lower Cholesky factor of `(n + λ) P`.
-    sqrt: SMatrix<f64, N, N>,
+    S: SMatrix<f64, N, N>,
     jittered: bool,
+}
+
+impl<const N: usize> SigmaRoot<N> {
+    fn column(&self, k: usize) -> SVector<f64, N> {
+        SVector::from_column_slice(&self.S.as_slice()[k * N..(k + 1) * N])
+    }
+
+    /// The sigma point `x + S_k` (`sign` 1) or `x − S_k` (`sign` −1).
+    fn point(&self, k: usize, sign: f64) -> SVector<f64, N> {
+        let mut p = self.x;
+        for (pi, si) in p.iter_mut().zip(&self.S.as_slice()[k * N..(k + 1) * N]) {
+            *pi += sign * si;
+        }
+        p
+    }
+}
+
+/// A function's values at the sigma points, grouped by pairs: the centre value `y0` and, per
+/// column `k` of the square root, the difference `D_k = y(x + S_k) − y(x − S_k)` and the
+/// curvature `A_k = y(x + S_k) + y(x − S_k) − 2 y0`. `A` is zero in the columns from `a_cols`
+/// on and in the rows from `a_rows` on (where the function is affine).
+struct Pairs<const R: usize, const N: usize> {
+    y0: [f64; R],
+    D: [[f64; R]; N],
+    A: [[f64; R]; N],
+    a_cols: usize,
+    a_rows: usize,
+}
+
+impl<const R: usize, const N: usize> Pairs<R, N> {
+    fn new(y0: [f64; R], a_cols: usize, a_rows: usize) -> Self {
+        Self { y0, D: [[0.0; R]; N], A: [[0.0; R]; N], a_cols: a_cols.min(N), a_rows: a_rows.min(R) }
+    }
+
+    /// Stores the pair `(y(x + S_k), y(x − S_k))` of column `k`, rows `..rows`.
+    #[inline(always)]
+    fn set(&mut self, k: usize, plus: &SVector<f64, R>, minus: &SVector<f64, R>, rows: usize) {
+        for i in 0..rows {
+            self.D[k][i] = plus[i] - minus[i];
+            self.A[k][i] = (plus[i] - self.y0[i]) + (minus[i] - self.y0[i]);
+        }
+    }
+
+    fn is_finite(&self) -> bool {
+        all_finite(&self.y0) && all_finite(self.D.as_flattened()) && all_finite(self.A.as_flattened())
+    }
 }
 
 /// Relative jitter levels tried when a covariance is not numerically positive definite
@@ -165,74 +239,110 @@ impl<const N: usize, const L: usize> Ukf<N, L> {
         &self.wc
     }
 
-    /// The sigma points of a belief as columns, and whether jitter was needed.
+    /// The sigma points of a belief as columns (`x`, then `x + S_k`, then `x − S_k`), and
+    /// whether jitter was needed.
     pub fn sigma_points(&self, b: &Belief<N>) -> Result<(SMatrix<f64, N, L>, bool), UkfError> {
-        self.sigma_set(b).map(|s| (s.points, s.jittered))
+        let root = self.sigma_root(b)?;
+        let points = SMatrix::<f64, N, L>::from_fn(|i, j| match j {
+            0 => root.x[i],
+            j if j <= N => root.point(j - 1, 1.0)[i],
+            j => root.point(j - N - 1, -1.0)[i],
+        });
+        Ok((points, root.jittered))
     }
 
-    fn sigma_set(&self, b: &Belief<N>) -> Result<SigmaSet<N, L>, UkfError> {
-        let (sqrt, jittered) = cholesky_lower(&(b.P * self.scale))?;
-        let mut points = SMatrix::<f64, N, L>::zeros();
-        let x = b.x.as_slice();
-        // Column 0 is x, columns 1..=N are x + L_k, columns N+1..=2N are x − L_k.
-        let (centre, rest) = points.as_mut_slice().split_at_mut(N);
-        centre.copy_from_slice(x);
-        let (plus, minus) = rest.split_at_mut(N * N);
-        for ((p, m), lk) in plus.chunks_exact_mut(N).zip(minus.chunks_exact_mut(N)).zip(sqrt.as_slice().chunks_exact(N)) {
-            for (((pi, mi), xi), li) in p.iter_mut().zip(m.iter_mut()).zip(x).zip(lk) {
-                *pi = xi + li;
-                *mi = xi - li;
-            }
-        }
-        Ok(SigmaSet { points, sqrt, jittered })
+    fn sigma_root(&self, b: &Belief<N>) -> Result<SigmaRoot<N>, UkfError> {
+        let (S, jittered) = cholesky_lower(&(b.P * self.scale))?;
+        Ok(SigmaRoot { x: b.x, S, jittered })
     }
 
     /// Predict with process model `f` and additive process noise `Q`.
-    pub fn predict(
-        &self,
-        prior: &Belief<N>,
-        f: &impl ProcessModel<N>,
-        Q: &SMatrix<f64, N, N>,
-    ) -> Result<Prediction<N>, UkfError> {
-        let (sigmas, jittered) = self.sigma_points(prior)?;
-        let mut prop = SMatrix::<f64, N, L>::zeros();
-        for i in 0..L {
-            prop.set_column(i, &f.propagate(&sigmas.column(i).into_owned()));
+    pub fn predict<F: ProcessModel<N>>(&self, prior: &Belief<N>, f: &F, Q: &SMatrix<f64, N, N>) -> Result<Prediction<N>, UkfError> {
+        let root = self.sigma_root(prior)?;
+        let nonlinear = F::AFFINE_FROM.min(N);
+        let y0 = f.propagate(&root.x);
+        // Every pair has a curvature in the nonlinear rows; the affine rows have none and
+        // their difference is 2 F S_k.
+        let mut pairs = Pairs::<N, N>::new(y0.into(), N, nonlinear);
+        for k in 0..N {
+            pairs.set(k, &f.propagate(&root.point(k, 1.0)), &f.propagate(&root.point(k, -1.0)), nonlinear);
+            if nonlinear < N {
+                let g = f.linear(&root.column(k));
+                for i in nonlinear..N {
+                    pairs.D[k][i] = 2.0 * g[i];
+                }
+            }
         }
-        if !all_finite(prop.as_slice()) {
+        if !pairs.is_finite() {
             return Err(UkfError::NonFinite);
         }
-        let x = weighted_mean(&prop, &self.wm);
-        subtract_from_columns(&mut prop, &x);
-        let spread = symmetric(&weighted_outer(&prop, &self.wc, &prop));
-        Ok(Prediction { belief: Belief { x, P: spread + Q }, spread, jittered })
+        let (x, spread) = self.moments(&pairs);
+        Ok(Prediction { belief: Belief { x, P: spread + Q }, spread, jittered: root.jittered })
     }
 
     /// The measurement predicted from `predicted` (sigma points redrawn from it).
-    pub fn predict_measurement<const M: usize>(
+    pub fn predict_measurement<const M: usize, H: MeasurementModel<N, M>>(
         &self,
         predicted: &Belief<N>,
-        h: &impl MeasurementModel<N, M>,
+        h: &H,
     ) -> Result<MeasurementPrediction<N, M>, UkfError> {
-        let sig = self.sigma_set(predicted)?;
-        let mut zs = SMatrix::<f64, M, L>::zeros();
-        for i in 0..L {
-            zs.set_column(i, &h.measure(&sig.points.column(i).into_owned()));
+        let root = self.sigma_root(predicted)?;
+        let nonlinear = H::AFFINE_FROM.min(N);
+        let mut pairs = Pairs::<M, N>::new(h.measure(&root.x).into(), nonlinear, M);
+        for k in 0..N {
+            if k < nonlinear {
+                pairs.set(k, &h.measure(&root.point(k, 1.0)), &h.measure(&root.point(k, -1.0)), M);
+            } else {
+                // S_k is zero in the nonlinear states: h(x ± S_k) = h(x) ± H S_k.
+                let g = h.linear(&root.column(k));
+                for i in 0..M {
+                    pairs.D[k][i] = 2.0 * g[i];
+                }
+            }
         }
-        if !all_finite(zs.as_slice()) {
+        if !pairs.is_finite() {
             return Err(UkfError::NonFinite);
         }
-        // The state deviations are exactly 0 and ±√((n+λ)P) columns, and the outer weights
-        // are equal: Pxz = W_i Σ_k L_k (z_{k+1} − z_{N+k+1})ᵀ (the mean cancels).
-        let mut dz_pairs = SMatrix::<f64, M, N>::zeros();
-        for k in 0..N {
-            dz_pairs.set_column(k, &(zs.column(k + 1) - zs.column(N + k + 1)));
+        let (z, Pzz) = self.moments(&pairs);
+        // The state deviations are 0 and ±S_k, with equal weights W: Pxz = W Σ_k S_k D_kᵀ.
+        let Pxz = lower_times_pairs(&root.S, self.wc[1], &pairs.D);
+        Ok(MeasurementPrediction { z, Pzz, Pxz, jittered: root.jittered })
+    }
+
+    /// Mean `Σ Wm_i y_i` and spread `Σ Wc_i (y_i − ȳ)(y_i − ȳ)ᵀ` of the values at the sigma
+    /// points, regrouped by pairs. With `W` the weight of every non-central point
+    /// (`Wm_0 + 2N W = 1`): `ȳ = y0 + W Σ A_k`; with `c = y0 − ȳ` and `m_k = c + A_k / 2` (the
+    /// mean of a pair's two deviations, which are `m_k ± D_k / 2`),
+    /// `spread = Wc_0 c cᵀ + 2W Σ_k m_k m_kᵀ + (W/2) Σ_k D_k D_kᵀ`. Exactly the unscented
+    /// transform, with half the outer products (and only their lower triangles).
+    #[inline(always)]
+    fn moments<const R: usize>(&self, p: &Pairs<R, N>) -> (SVector<f64, R>, SMatrix<f64, R, R>) {
+        let w = self.wc[1];
+        let (rows, cols) = (p.a_rows, p.a_cols);
+        let mut c = [0.0; R];
+        for a in &p.A[..cols] {
+            for (ci, ai) in c[..rows].iter_mut().zip(a) {
+                *ci -= w * ai;
+            }
         }
-        let Pxz = weighted_outer(&sig.sqrt, &SVector::<f64, N>::repeat(self.wc[1]), &dz_pairs);
-        let z = weighted_mean(&zs, &self.wm);
-        subtract_from_columns(&mut zs, &z);
-        let Pzz = symmetric(&weighted_outer(&zs, &self.wc, &zs));
-        Ok(MeasurementPrediction { z, Pzz, Pxz, jittered: sig.jittered })
+        let mut mean = p.y0;
+        for (mi, ci) in mean.iter_mut().zip(&c) {
+            *mi -= ci;
+        }
+        let mut spread = [[0.0; R]; R];
+        for d in &p.D {
+            add_outer_lower(&mut spread, 0.5 * w, d, R);
+        }
+        // Pairs without curvature have m_k = c.
+        add_outer_lower(&mut spread, self.wc[0] + 2.0 * w * (N - cols) as f64, &c, rows);
+        for a in &p.A[..cols] {
+            let mut m = c;
+            for (mi, ai) in m[..rows].iter_mut().zip(a) {
+                *mi += 0.5 * ai;
+            }
+            add_outer_lower(&mut spread, 2.0 * w, &m, rows);
+        }
+        (SVector::from(mean), mirror_lower(spread))
     }
 
     /// Fuse measurement `z` with noise `R` into `predicted`, given its measurement prediction.
@@ -245,13 +355,20 @@ impl<const N: usize, const L: usize> Ukf<N, L> {
     ) -> Result<Correction<N, M>, UkfError> {
         let S = mp.Pzz + R;
         let l = cholesky(&S).ok_or(UkfError::InnovationNotPositiveDefinite)?;
-        // K = Pxz S⁻¹  ⇔  S Kᵀ = Pxzᵀ (S symmetric).
-        let K = cholesky_solve(&l, &mp.Pxz.transpose()).transpose();
+        // With S = L Lᵀ and B = L⁻¹ Pxzᵀ: K = Pxz S⁻¹ = (L⁻ᵀ B)ᵀ and K S Kᵀ = Bᵀ B.
+        let B = forward_solve(&l, &mp.Pxz.transpose());
+        let K = back_solve(&l, &B).transpose();
         let nu = z - mp.z;
-        let nis = nu.dot(&cholesky_solve(&l, &nu));
+        let e = forward_solve(&l, &nu);
+        let nis = e.dot(&e);
         let x = predicted.x + K * nu;
-        let P = symmetric(&(predicted.P - K * mp.Pxz.transpose()));
-        let belief = Belief { x, P };
+        // P⁺ = P⁻ − Bᵀ B, as rank-one updates by the rows of B (the columns of Bᵀ), in
+        // the lower triangle.
+        let mut P = predicted.P.data.0;
+        for r in &B.transpose().data.0 {
+            add_outer_lower(&mut P, -1.0, r, N);
+        }
+        let belief = Belief { x, P: mirror_lower(P) };
         if !(belief.is_finite() && nis.is_finite()) {
             return Err(UkfError::NonFinite);
         }
@@ -259,40 +376,37 @@ impl<const N: usize, const L: usize> Ukf<N, L> {
     }
 }
 
-/// `Σ_k w_k m_k` over the columns `m_k`.
-fn weighted_mean<const R: usize, const C: usize>(m: &SMatrix<f64, R, C>, w: &SVector<f64, C>) -> SVector<f64, R> {
-    let mut out = [0.0; R];
-    for (col, wk) in m.as_slice().chunks_exact(R).zip(w.iter()) {
-        for (o, v) in out.iter_mut().zip(col) {
-            *o += wk * v;
-        }
-    }
-    SVector::from(out)
-}
-
-/// Subtracts `v` from every column of `m`, in place.
-fn subtract_from_columns<const R: usize, const C: usize>(m: &mut SMatrix<f64, R, C>, v: &SVector<f64, R>) {
-    for col in m.as_mut_slice().chunks_exact_mut(R) {
-        for (c, vi) in col.iter_mut().zip(v.iter()) {
-            *c -= vi;
+/// `out += w a aᵀ` in the lower triangle of the leading `rows × rows` block (`out[j][i]` is
+/// row `i`, column `j`).
+#[inline(always)]
+fn add_outer_lower<const R: usize>(out: &mut [[f64; R]; R], w: f64, a: &[f64; R], rows: usize) {
+    for j in 0..rows {
+        let s = w * a[j];
+        for (o, ai) in out[j][j..rows].iter_mut().zip(&a[j..rows]) {
+            *o += s * ai;
         }
     }
 }
 
-/// `Σ_k w_k a_k b_kᵀ` over the columns of `a` and `b`, written as column AXPYs over
-/// contiguous memory so the compiler vectorises it (nalgebra's generic product for these
-/// small static shapes does not).
-fn weighted_outer<const R: usize, const C: usize, const K: usize>(
-    a: &SMatrix<f64, R, K>,
-    w: &SVector<f64, K>,
-    b: &SMatrix<f64, C, K>,
-) -> SMatrix<f64, R, C> {
-    let mut out = [[0.0; R]; C];
-    for ((ak, bk), wk) in a.as_slice().chunks_exact(R).zip(b.as_slice().chunks_exact(C)).zip(w.iter()) {
-        for (col, bjk) in out.iter_mut().zip(bk) {
-            let s = wk * bjk;
-            for (o, aik) in col.iter_mut().zip(ak) {
-                *o += s * aik;
+/// The symmetric matrix whose lower triangle is `lower`'s.
+fn mirror_lower<const R: usize>(lower: [[f64; R]; R]) -> SMatrix<f64, R, R> {
+    let mut m = SMatrix::from(lower);
+    for j in 0..R {
+        for i in 0..j {
+            m[(i, j)] = m[(j, i)];
+        }
+    }
+    m
+}
+
+/// `w Σ_k S_k D_kᵀ` for a lower-triangular `S` (column `k` is zero above row `k`).
+fn lower_times_pairs<const N: usize, const M: usize>(S: &SMatrix<f64, N, N>, w: f64, D: &[[f64; M]; N]) -> SMatrix<f64, N, M> {
+    let mut out = [[0.0; N]; M];
+    for (k, (sk, dk)) in S.as_slice().chunks_exact(N).zip(D).enumerate() {
+        for (col, dj) in out.iter_mut().zip(dk) {
+            let s = w * dj;
+            for (o, si) in col[k..].iter_mut().zip(&sk[k..]) {
+                *o += s * si;
             }
         }
     }
@@ -349,6 +463,11 @@ pub fn cholesky<const D: usize>(a: &SMatrix<f64, D, D>) -> Option<SMatrix<f64, D
 
 /// Solves `L Lᵀ X = B` by forward and back substitution, `L` from `cholesky`.
 pub fn cholesky_solve<const D: usize, const K: usize>(l: &SMatrix<f64, D, D>, b: &SMatrix<f64, D, K>) -> SMatrix<f64, D, K> {
+    back_solve(l, &forward_solve(l, b))
+}
+
+/// Solves `L X = B` (forward substitution), `L` lower triangular.
+pub fn forward_solve<const D: usize, const K: usize>(l: &SMatrix<f64, D, D>, b: &SMatrix<f64, D, K>) -> SMatrix<f64, D, K> {
     let mut x = *b;
     for col in x.as_mut_slice().chunks_exact_mut(D) {
         for i in 0..D {
@@ -358,6 +477,14 @@ pub fn cholesky_solve<const D: usize, const K: usize>(l: &SMatrix<f64, D, D>, b:
             }
             col[i] = s / l[(i, i)];
         }
+    }
+    x
+}
+
+/// Solves `Lᵀ X = B` (back substitution), `L` lower triangular.
+pub fn back_solve<const D: usize, const K: usize>(l: &SMatrix<f64, D, D>, b: &SMatrix<f64, D, K>) -> SMatrix<f64, D, K> {
+    let mut x = *b;
+    for col in x.as_mut_slice().chunks_exact_mut(D) {
         for i in (0..D).rev() {
             let mut s = col[i];
             for k in i + 1..D {
@@ -392,6 +519,27 @@ pub fn cholesky_lower<const D: usize>(a: &SMatrix<f64, D, D>) -> Result<(SMatrix
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// `Σ_k w_k m_k` over the columns `m_k`.
+    fn weighted_mean<const R: usize, const C: usize>(m: &SMatrix<f64, R, C>, w: &SVector<f64, C>) -> SVector<f64, R> {
+        m * w
+    }
+
+    /// Subtracts `v` from every column of `m`, in place.
+    fn subtract_from_columns<const R: usize, const C: usize>(m: &mut SMatrix<f64, R, C>, v: &SVector<f64, R>) {
+        for mut col in m.column_iter_mut() {
+            col -= v;
+        }
+    }
+
+    /// `Σ_k w_k a_k b_kᵀ` over the columns of `a` and `b`.
+    fn weighted_outer<const R: usize, const C: usize, const K: usize>(
+        a: &SMatrix<f64, R, K>,
+        w: &SVector<f64, K>,
+        b: &SMatrix<f64, C, K>,
+    ) -> SMatrix<f64, R, C> {
+        (0..K).fold(SMatrix::zeros(), |acc, k| acc + a.column(k) * b.column(k).transpose() * w[k])
+    }
 
     struct Linear;
     impl ProcessModel<2> for Linear {
@@ -469,14 +617,69 @@ mod tests {
         assert!(cholesky_lower(&nan).is_err());
     }
 
+    /// The textbook unscented transform of the sigma points' images `ys` (columns).
+    fn textbook<const R: usize, const C: usize>(ys: &SMatrix<f64, R, C>, u: &Ukf<3, C>) -> (SVector<f64, R>, SMatrix<f64, R, R>) {
+        let y = weighted_mean(ys, u.mean_weights());
+        let mut d = *ys;
+        subtract_from_columns(&mut d, &y);
+        (y, weighted_outer(&d, u.covariance_weights(), &d))
+    }
+
+    /// Nonlinear in the first state; the other rows are affine (in all three states).
+    struct Curved<const DECLARED: bool>;
+    impl<const DECLARED: bool> ProcessModel<3> for Curved<DECLARED> {
+        const AFFINE_FROM: usize = if DECLARED { 1 } else { 3 };
+        fn propagate(&self, x: &SVector<f64, 3>) -> SVector<f64, 3> {
+            SVector::<f64, 3>::new(x[0].sin() + x[1] * x[2], x[1] + 0.1 * x[2] + 0.5, 2.0 * x[2] - 0.3 * x[0] - 1.0)
+        }
+    }
+    /// Nonlinear in the first state, affine in the others with constant coefficients.
+    struct Bent<const DECLARED: bool>;
+    impl<const DECLARED: bool> MeasurementModel<3, 2> for Bent<DECLARED> {
+        const AFFINE_FROM: usize = if DECLARED { 1 } else { 3 };
+        fn measure(&self, x: &SVector<f64, 3>) -> SVector<f64, 2> {
+            SVector::<f64, 2>::new(x[0] * x[0] + 3.0 * x[1] - x[2] + 4.0, (0.7 * x[0]).exp() + 0.5 * x[2])
+        }
+    }
+
+    fn belief3() -> Belief<3> {
+        let A = SMatrix::<f64, 3, 3>::new(0.9, 0.0, 0.0, 0.4, 0.7, 0.0, -0.3, 0.2, 0.5);
+        Belief { x: SVector::<f64, 3>::new(0.4, -1.2, 2.0), P: A * A.transpose() }
+    }
+
     #[test]
-    fn the_weighted_outer_product_is_a_weighted_matrix_product() {
-        let a = SMatrix::<f64, 3, 5>::from_fn(|i, j| (i as f64 + 1.0) * (j as f64 - 2.0).powi(2) - 0.3 * j as f64);
-        let b = SMatrix::<f64, 2, 5>::from_fn(|i, j| (i as f64 - 0.5) * (j as f64 + 1.0).sqrt());
-        let w = SVector::<f64, 5>::from([0.1, -0.2, 0.3, 0.4, 2.0]);
-        let expect = a * SMatrix::<f64, 5, 5>::from_diagonal(&w) * b.transpose();
-        assert!((weighted_outer(&a, &w, &b) - expect).norm() < 1e-13);
-        assert!((weighted_mean(&a, &w) - a * w).norm() < 1e-13);
+    fn the_predict_is_the_textbook_unscented_transform_with_or_without_affine_rows() {
+        for u in [Ukf::<3, 7>::new(1.0, 2.0, 0.0).unwrap(), Ukf::<3, 7>::new(0.3, 2.0, 1.0).unwrap()] {
+            let b = belief3();
+            let (s, _) = u.sigma_points(&b).unwrap();
+            let ys = SMatrix::<f64, 3, 7>::from_fn(|i, j| Curved::<false>.propagate(&s.column(j).into_owned())[i]);
+            let (y, spread) = textbook(&ys, &u);
+            let Q = SMatrix::<f64, 3, 3>::identity() * 0.01;
+            let plain = u.predict(&b, &Curved::<false>, &Q).unwrap();
+            let affine = u.predict(&b, &Curved::<true>, &Q).unwrap();
+            for p in [plain, affine] {
+                assert!((p.belief.x - y).norm() < 1e-12 && (p.spread - spread).norm() < 1e-12, "{p:?}");
+                assert!((p.belief.P - (spread + Q)).norm() < 1e-12);
+            }
+        }
+    }
+
+    #[test]
+    fn the_measurement_prediction_is_the_textbook_transform_without_evaluating_the_affine_tail() {
+        for u in [Ukf::<3, 7>::new(1.0, 2.0, 0.0).unwrap(), Ukf::<3, 7>::new(0.3, 2.0, 1.0).unwrap()] {
+            let b = belief3();
+            let (s, _) = u.sigma_points(&b).unwrap();
+            let zs = SMatrix::<f64, 2, 7>::from_fn(|i, j| Bent::<false>.measure(&s.column(j).into_owned())[i]);
+            let (z, Pzz) = textbook(&zs, &u);
+            let mut dx = s;
+            subtract_from_columns(&mut dx, &b.x);
+            let mut dz = zs;
+            subtract_from_columns(&mut dz, &z);
+            let Pxz = weighted_outer(&dx, u.covariance_weights(), &dz);
+            for mp in [u.predict_measurement(&b, &Bent::<false>).unwrap(), u.predict_measurement(&b, &Bent::<true>).unwrap()] {
+                assert!((mp.z - z).norm() < 1e-12 && (mp.Pzz - Pzz).norm() < 1e-12 && (mp.Pxz - Pxz).norm() < 1e-12, "{mp:?}");
+            }
+        }
     }
 
     #[test]
