@@ -105,3 +105,20 @@ fn setpoints_are_finite_on_every_tick() {
     assert!(out.samples.iter().any(|s| s.is_frame && s.bbox.is_none()));
     assert!(out.samples.iter().all(|s| s.setpoint.is_finite()));
 }
+
+/// The filter is consistent on the paper's first 60 s (3 seeds): the world-block ANEES lies
+/// in a band around its expectation 6 (χ²(18)/3 gives [2.74, 10.5]; [3, 10.5] is asserted) and
+/// the box NIS averages near its dimension 3. The previous diagonal-Q filter had NIS 0.09 and
+/// ANEES 20 (docs/sim.md): it fails both.
+#[test]
+fn paper_filter_is_consistent() {
+    let s = scenario("paper", 60.0);
+    let runs: Vec<Metrics> = (1..=3).map(|seed| sim(&s, Variant { seed: Some(seed), ..Variant::default() }).metrics).collect();
+    let anees = runs.iter().map(|m| m.anees).sum::<f64>() / 3.0;
+    let nis = runs.iter().map(|m| m.nis_mean).sum::<f64>() / 3.0;
+    assert!((3.0..=10.5).contains(&anees), "ANEES {anees}: {runs:?}");
+    assert!((2.4..=3.6).contains(&nis), "NIS mean {nis}: {runs:?}");
+    for m in &runs {
+        assert!(m.nis_out_pct < 10.0 && m.pos_err_pct_mean < 2.0 && m.vel_rmse < 0.15, "{m:?}");
+    }
+}
