@@ -13,7 +13,7 @@ use tokio::time::timeout;
 const T: Duration = Duration::from_secs(5);
 
 fn cfg() -> DetectionConfig {
-    DetectionConfig { host: "127.0.0.1".into(), port: 0, channel_capacity: 2, ..Default::default() }
+    DetectionConfig { bind: "127.0.0.1:0".into(), channel_capacity: 2, ..Default::default() }
 }
 
 fn datagram(t: f64, x0: f64) -> String {

@@ -7,6 +7,8 @@ use std::time::Duration;
 
 use boxtrack::controller::Setpoint;
 use boxtrack::link::connection::{open, LinkConfig, LinkError, LinkRx, LinkTx, Received};
+use boxtrack::link::flavour::AutopilotConfig;
+use boxtrack::link::signing::SecurityConfig;
 use boxtrack::link::dialect::{
     MavAutopilot, MavFrame, MavMessage, MavModeFlag, MavSeverity, MavState, MavType, HEARTBEAT_DATA,
 };
@@ -42,9 +44,19 @@ async fn recv(rx: &mut LinkRx) -> Received {
     timeout(T, rx.recv()).await.expect("recv timed out").expect("recv failed")
 }
 
+/// The `[autopilot]` section locking system `id` (`None`: the first autopilot heard).
+fn autopilot(id: Option<u8>) -> AutopilotConfig {
+    AutopilotConfig { system_id: id.unwrap_or(0), ..Default::default() }
+}
+
+fn url(url: String) -> LinkConfig {
+    LinkConfig { url, ..Default::default() }
+}
+
 /// A link in `udpin` mode on 127.0.0.1:0 and a fake autopilot socket.
-async fn udpin_link(cfg: LinkConfig) -> (LinkRx, LinkTx, UdpSocket, std::net::SocketAddr) {
-    let (rx, tx) = timeout(T, open(&LinkConfig { url: "udpin:127.0.0.1:0".into(), ..cfg })).await.unwrap().unwrap();
+async fn udpin_link(ap: AutopilotConfig, security: SecurityConfig) -> (LinkRx, LinkTx, UdpSocket, std::net::SocketAddr) {
+    let link = url("udpin:127.0.0.1:0".into());
+    let (rx, tx) = timeout(T, open(&link, &ap, &security)).await.unwrap().unwrap();
     let addr = rx.local_addr().unwrap();
     let ap = UdpSocket::bind("127.0.0.1:0").await.unwrap();
     (rx, tx, ap, addr)
@@ -60,9 +72,8 @@ async fn recv_datagram(sock: &UdpSocket) -> Vec<u8> {
 #[tokio::test]
 async fn udpout_sends_heartbeat_and_setpoint_exactly_as_built() {
     let ap = UdpSocket::bind("127.0.0.1:0").await.unwrap();
-    let url = format!("udpout:{}", ap.local_addr().unwrap());
-    let cfg = LinkConfig { url, autopilot_system_id: Some(42), ..Default::default() };
-    let (mut rx, mut tx) = timeout(T, open(&cfg)).await.unwrap().unwrap();
+    let url_ = format!("udpout:{}", ap.local_addr().unwrap());
+    let (mut rx, mut tx) = timeout(T, open(&url(url_), &autopilot(Some(42)), &SecurityConfig::default())).await.unwrap().unwrap();
 
     let sent_hb = timeout(T, tx.send(&messages::heartbeat())).await.unwrap().unwrap();
     let sp = Setpoint { v_ned_mps: Vector3::new(1.0, -0.5, 0.2), yaw_rate_radps: 0.1 };
@@ -97,7 +108,7 @@ async fn udpout_sends_heartbeat_and_setpoint_exactly_as_built() {
 #[tokio::test]
 async fn recv_verdict_reports_rejected_frames_too() {
     use boxtrack::link::inbound::Rejection;
-    let (mut rx, _tx, ap, addr) = udpin_link(LinkConfig { autopilot_system_id: Some(1), ..Default::default() }).await;
+    let (mut rx, _tx, ap, addr) = udpin_link(autopilot(Some(1)), SecurityConfig::default()).await;
     ap.send_to(&frame_from(2, 1, 0, &autopilot_heartbeat()), addr).await.unwrap();
     ap.send_to(&frame_from(1, 1, 0, &autopilot_heartbeat()), addr).await.unwrap();
     let v = timeout(T, rx.recv_verdict()).await.unwrap().unwrap();
@@ -109,7 +120,7 @@ async fn recv_verdict_reports_rejected_frames_too() {
 
 #[tokio::test]
 async fn udpin_learns_the_autopilot_and_replies_to_it() {
-    let (mut rx, mut tx, ap, addr) = udpin_link(LinkConfig::default()).await;
+    let (mut rx, mut tx, ap, addr) = udpin_link(autopilot(None), SecurityConfig::default()).await;
     assert!(matches!(tx.send(&messages::heartbeat()).await, Err(LinkError::NoPeerYet)));
     assert!(tx.target().is_none());
 
@@ -127,7 +138,7 @@ async fn udpin_learns_the_autopilot_and_replies_to_it() {
 
 #[tokio::test]
 async fn garbage_and_crc_errors_only_move_counters() {
-    let (mut rx, _tx, ap, addr) = udpin_link(LinkConfig { autopilot_system_id: Some(1), ..Default::default() }).await;
+    let (mut rx, _tx, ap, addr) = udpin_link(autopilot(Some(1)), SecurityConfig::default()).await;
     let garbage = [0x00u8, 0x13, 0x37, 0x42, 0x99];
     let mut corrupt = frame_from(1, 1, 0, &text("corrupt me"));
     let last = corrupt.len() - 3;
@@ -159,7 +170,7 @@ async fn garbage_and_crc_errors_only_move_counters() {
 
 #[tokio::test]
 async fn frames_from_another_system_are_dropped() {
-    let (mut rx, _tx, ap, addr) = udpin_link(LinkConfig::default()).await;
+    let (mut rx, _tx, ap, addr) = udpin_link(autopilot(None), SecurityConfig::default()).await;
     ap.send_to(&frame_from(9, 1, 0, &text("before any autopilot")), addr).await.unwrap();
     ap.send_to(&frame_from(1, 1, 0, &autopilot_heartbeat()), addr).await.unwrap();
     ap.send_to(&frame_from(2, 1, 0, &autopilot_heartbeat()), addr).await.unwrap();
@@ -190,8 +201,8 @@ fn signed_frame(signer: &SigningData, sys: u8, seq: u8, msg: &MavMessage) -> Vec
 #[tokio::test]
 async fn signing_required_accepts_signed_rejects_unsigned_and_signs_outgoing() {
     let key = [0x5Au8; 32];
-    let cfg = LinkConfig { signing_key_file: Some(key_file(&key)), require_signed: true, ..Default::default() };
-    let (mut rx, mut tx, ap, addr) = udpin_link(cfg).await;
+    let security = SecurityConfig { signing_key_file: Some(key_file(&key)), require_signed: true, link_id: 0 };
+    let (mut rx, mut tx, ap, addr) = udpin_link(autopilot(None), security).await;
     let signer = SigningData::from_config(SigningConfig::new(key, 1, true, false));
     let wrong = SigningData::from_config(SigningConfig::new([0x11; 32], 1, true, false));
 
@@ -218,9 +229,9 @@ async fn signing_required_accepts_signed_rejects_unsigned_and_signs_outgoing() {
 async fn tcpout_reassembles_a_byte_stream() {
     use tokio::io::AsyncWriteExt;
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
-    let url = format!("tcpout:{}", listener.local_addr().unwrap());
-    let cfg = LinkConfig { url, ..Default::default() };
-    let (link, accepted) = tokio::join!(open(&cfg), listener.accept());
+    let link = url(format!("tcpout:{}", listener.local_addr().unwrap()));
+    let (ap, security) = (autopilot(None), SecurityConfig::default());
+    let (link, accepted) = tokio::join!(open(&link, &ap, &security), listener.accept());
     let (mut rx, mut tx) = link.unwrap();
     let (mut server, _) = accepted.unwrap();
 

@@ -98,34 +98,85 @@ fn setpoints_after(s: &State, at: Instant) -> usize {
     s.received.iter().filter(|r| is_setpoint(&r.msg) && r.at > at + grace).count()
 }
 
-#[tokio::test]
-async fn pilot_override_stops_everything_and_only_the_operator_re_engages() {
-    for cfg in [FakeConfig::px4(), FakeConfig::ardupilot()] {
-        let (offboard, manual) = (cfg.offboard_mode(), cfg.manual_mode());
-        let fake = FakeAutopilot::start(cfg).await;
-        let run = runtime::start(config_for(&fake, EngageMode::Auto)).await.unwrap();
-        fake.wait_until(T, "engaged", |s| s.custom_mode == offboard).await;
-        fake.wait_until(T, "engaged statustext", |s| statustexts(s).iter().any(|t| t.contains("engaged"))).await;
+fn turning(sp: &[f32; 4]) -> bool {
+    sp[3].abs() > 1e-3
+}
 
-        fake.pilot_sets_mode(manual).await;
+#[tokio::test]
+async fn pilot_override_stops_commanding_and_the_operator_can_switch_back() {
+    for cfg in [FakeConfig::px4(), FakeConfig::ardupilot()] {
+        let (offboard, manual, px4) = (cfg.offboard_mode(), cfg.manual_mode(), cfg.flavour == Flavour::Px4);
+        let fake = FakeAutopilot::start(cfg).await;
+        if px4 {
+            assert!(!fake.pilot_sets_mode(offboard).await, "PX4 refuses offboard without a stream");
+        }
+        let run = runtime::start(config_for(&fake, EngageMode::Auto)).await.unwrap();
+        // The car sits right of the image centre: tracking setpoints turn right.
+        let _boxes = DetectionSender::start_offset(run.detection_addr.unwrap(), 50.0, 60.0).await;
+        fake.wait_until(T, "engaged", |s| s.custom_mode == offboard && said(s, "engaged")).await;
+        let engaged = Instant::now();
+        fake.wait_until(T, "turning setpoints", |s| velocity_setpoints_after(s, engaged).iter().any(turning)).await;
+
+        assert!(fake.pilot_sets_mode(manual).await);
         let at = Instant::now();
-        fake.wait_until(T, "override statustext", |s| statustexts(s).iter().any(|t| t.contains("override"))).await;
-        // Wait for three heartbeats after the override (≥ 2 s of silence to check).
+        fake.wait_until(T, "override statustext", |s| said(s, "override")).await;
+        // Three heartbeats after the override (≥ 2 s to look at).
         fake.wait_until(T, "3 heartbeats after the override", |s| {
             s.received.iter().filter(|r| is_heartbeat(&r.msg) && r.at > at).count() >= 3
         })
         .await;
         fake.with(|s| {
-            assert_eq!(setpoints_after(s, at), 0, "setpoints after the override");
+            let grace = at + Duration::from_millis(35);
+            let after = velocity_setpoints_after(s, grace);
+            assert!(after.len() > 50, "the proof-of-life stream goes on ({} setpoints)", after.len());
+            assert!(after.iter().all(|sp| *sp == [0.0; 4]), "only exact zeros after the override");
             assert_eq!(s.count(is_mode_command), 1, "no mode request after the override");
         });
-        // The operator switches back: boxtrack commands again, and still requests nothing.
-        fake.pilot_sets_mode(offboard).await;
+        // The operator switches back (PX4 accepts it because the stream is live), and the
+        // vehicle gets tracking setpoints again; boxtrack still requests nothing.
+        assert!(fake.pilot_sets_mode(offboard).await, "the autopilot accepts the operator's switch");
         let back = Instant::now();
-        fake.wait_until(T, "setpoints after re-engagement", |s| setpoints_after(s, back) >= 10).await;
-        run.shutdown().await.unwrap();
+        fake.wait_until(T, "re-engaged", |s| said(s, "re-engaged")).await;
+        fake.wait_until(T, "turning setpoints after re-engagement", |s| {
+            velocity_setpoints_after(s, back).iter().any(turning)
+        })
+        .await;
+        let summary = run.shutdown().await.unwrap();
         fake.with(|s| assert_eq!(s.count(is_mode_command), 1));
+        assert!(summary.proof_of_life_sent > 50, "{summary:?}");
     }
+}
+
+#[tokio::test]
+async fn latched_in_offboard_is_silent_and_the_zeros_resume_outside_it() {
+    // Lost action `none`: boxtrack falls silent while the vehicle is still in offboard (a
+    // setpoint there would fly; the autopilot's offboard-loss failsafe must act). Once the
+    // vehicle has left offboard the zeros resume, and the operator's switch back works.
+    let cfg = FakeConfig::px4();
+    let (offboard, manual) = (cfg.offboard_mode(), cfg.manual_mode());
+    let fake = FakeAutopilot::start(FakeConfig { custom_mode: offboard, ..cfg }).await;
+    let mut c = config_for(&fake, EngageMode::Manual);
+    c.runtime.lost_action = boxtrack::runtime::supervisor::LostAction::None;
+    c.runtime.coast_s = 0.3;
+    c.runtime.lost_s = 0.3;
+    let run = runtime::start(c).await.unwrap();
+    let boxes = DetectionSender::start(run.detection_addr.unwrap(), 50.0).await;
+    fake.wait_until(T, "tracking", |s| said(s, "tracking")).await;
+    drop(boxes);
+    fake.wait_until(T, "handed to the autopilot", |s| said(s, "handed to autopilot")).await;
+    let silent = Instant::now();
+    // Silent while in offboard (the autopilot's offboard-loss failsafe applies).
+    fake.wait_until(T, "2 heartbeats", |s| s.received.iter().filter(|r| is_heartbeat(&r.msg) && r.at > silent).count() >= 2).await;
+    fake.with(|s| assert_eq!(setpoints_after(s, silent), 0));
+    // The failsafe (here: the pilot) leaves offboard; the zeros resume, the switch back works.
+    assert!(fake.pilot_sets_mode(manual).await);
+    let left = Instant::now();
+    fake.wait_until(T, "proof of life", |s| setpoints_after(s, left) >= 10).await;
+    fake.with(|s| assert!(velocity_setpoints_after(s, left).iter().all(|sp| *sp == [0.0; 4])));
+    assert!(fake.pilot_sets_mode(offboard).await);
+    fake.wait_until(T, "re-engaged", |s| said(s, "re-engaged")).await;
+    run.shutdown().await.unwrap();
+    fake.with(|s| assert_eq!(s.count(is_mode_command), 0));
 }
 
 #[tokio::test]
@@ -184,6 +235,6 @@ async fn detections_track_then_coast_then_hold() {
         assert!(p.vx.abs() < 1e-3 && p.vy.abs() < 1e-3 && p.vz.abs() < 1e-3 && p.yaw_rate.abs() < 1e-3, "{p:?}");
     });
     assert!(summary.boxes_fused >= 40, "{summary:?}");
-    assert!(summary.latency_us.len() >= 20, "boxes act at once: {summary:?}");
+    assert!(summary.latency.count() >= 20, "boxes act at once: {summary:?}");
     assert_eq!(summary.non_finite_setpoints, 0);
 }

@@ -30,12 +30,15 @@
 //! # Public API
 //! - `Frame { t_capture_unix_s, t_receipt_unix_s, time_source, boxes: Vec<Candidate> }`,
 //!   `Candidate { bbox: BoxPx, score, class, id }`, `TimeSource { Capture, Receipt }`
-//! - `DetectionConfig` (serde, `Validate`), `DropReason`, `DetectionCounters`
+//! - `DetectionConfig` (the `[detection]` section; serde, `Validate`), `DetectionSource`,
+//!   `DropReason`, `DetectionCounters`
 //! - `Validator::new(cfg, intrinsics)`, `Validator::datagram(bytes, now_unix_s) ->
 //!   Result<Frame, DropReason>`, `Validator::counters()`
 //! - `camera::frame_from_tracking_status(&CAMERA_TRACKING_IMAGE_STATUS_DATA, now, &Intrinsics)`
-//! - `select::{Selector, SelectorConfig}`: class filter, locked id, nearest inside the gate
-//! - `udp::UdpSource`: `bind(host, port)`, `local_addr()`, `run(validator, mpsc::Sender<Frame>)`
+//! - `select::Selector::new(max_nis)`: locked id, nearest inside the gate (the runtime
+//!   passes the estimator's own `nis_gate_box`: one gate)
+//! - `udp::UdpSource`: `bind(cfg, intrinsics)` (binds `cfg.bind`), `local_addr()`,
+//!   `recv_one()` (cancel-safe), `spawn()`
 
 use serde::{Deserialize, Serialize};
 
@@ -179,33 +182,49 @@ impl DetectionCounters {
     }
 }
 
-/// The detector input's configuration (`[detection]`).
+/// Where boxes come from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum DetectionSource {
+    /// JSON datagrams on `bind` (`udp::UdpSource`).
+    #[default]
+    Udp,
+    /// CAMERA_TRACKING_IMAGE_STATUS from a camera component of the vehicle (`camera`).
+    Camera,
+}
+
+/// The `[detection]` section: the detector input, its checks and the target gate.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct DetectionConfig {
-    /// Address to bind for detector datagrams. Default `127.0.0.1` (local detector only).
-    pub host: String,
-    /// UDP port. Default 14600.
-    pub port: u16,
+    /// `udp` or `camera`. Default `udp`.
+    pub source: DetectionSource,
+    /// `IP:PORT` the UDP source binds (port 0 picks a free one). Default `127.0.0.1:14600`
+    /// (a detector on this machine only).
+    pub bind: String,
+    /// With `source = "camera"`: the camera's component id; 0 = any component of the
+    /// vehicle's system other than the autopilot. Default 0.
+    pub camera_component: u8,
     /// Frames whose capture time is older than this are dropped (s). Default 0.5.
     pub max_age_s: f64,
     /// Tolerance for capture times ahead of our clock (s). Default 0.05.
     pub max_future_s: f64,
     /// Classes that can be the target; boxes of other classes (or without a class, when the
     /// list is not empty) are removed from frames and counted in `boxes_other_class`. Empty =
-    /// any class. Default empty. (`select::SelectorConfig::classes` applies the same rule.)
+    /// any class. Default empty.
     pub classes: Vec<String>,
     /// At most one warning per reason per this many seconds. Default 5.
     pub warn_interval_s: f64,
-    /// Frames buffered between the UDP source and the runtime. Default 16.
+    /// Frames buffered by `UdpSource::spawn` between the socket and a consumer. Default 16.
     pub channel_capacity: usize,
 }
 
 impl Default for DetectionConfig {
     fn default() -> Self {
         Self {
-            host: "127.0.0.1".into(),
-            port: 14600,
+            source: DetectionSource::Udp,
+            bind: "127.0.0.1:14600".into(),
+            camera_component: 0,
             max_age_s: 0.5,
             max_future_s: 0.05,
             classes: Vec::new(),
@@ -215,13 +234,19 @@ impl Default for DetectionConfig {
     }
 }
 
+impl DetectionConfig {
+    /// `bind` as a socket address.
+    pub fn bind_addr(&self) -> Result<std::net::SocketAddr, ConfigError> {
+        self.bind.parse().map_err(|_| {
+            ConfigError::new("detection.bind", format!("expected IP:PORT such as 127.0.0.1:14600, got {:?}", self.bind))
+        })
+    }
+}
+
 impl Validate for DetectionConfig {
     fn validate(&self, key: &str) -> Result<(), ConfigError> {
-        if self.host.parse::<std::net::IpAddr>().is_err() {
-            return Err(ConfigError::new(
-                ConfigError::key(key, "host"),
-                format!("must be an IP address such as 127.0.0.1, got {:?}", self.host),
-            ));
+        if let Err(e) = self.bind_addr() {
+            return Err(ConfigError::new(ConfigError::key(key, "bind"), e.reason));
         }
         ConfigError::in_range(key, "max_age_s", self.max_age_s, 0.001, 10.0)?;
         ConfigError::in_range(key, "max_future_s", self.max_future_s, 0.0, 10.0)?;

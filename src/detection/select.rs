@@ -1,12 +1,12 @@
 //! Which box is the target when a frame has several.
 //!
-//! Owns: the class filter, the locked track id and the choice by the estimator's gate. Must
-//! never: depend on the estimator — its gate comes in as a closure returning the NIS
-//! (normalised innovation squared) a box would have, without changing the filter.
+//! Owns: the locked track id and the choice by the estimator's gate. Must never: depend on
+//! the estimator — its gate comes in as a closure returning the NIS (normalised innovation
+//! squared) a box would have, without changing the filter.
 //!
 //! Rules, in order:
-//! 1. Only boxes of a configured class count (no classes configured: every box counts; a box
-//!    without a class never matches a non-empty list).
+//! 1. Frames come from `Validator`, which has already removed boxes of other classes
+//!    (`DetectionConfig::classes`): every box in a frame is a candidate.
 //! 2. `select_initial` (the estimator has no prediction yet): the box with the locked id if
 //!    present, else the highest score (ties: the largest area).
 //! 3. `select_gated` (with the estimator's `nis`): the box with the locked id if its NIS is
@@ -15,33 +15,8 @@
 //! 4. Choosing a box with an id locks that id; `reset()` (the runtime calls it when the
 //!    estimator is reset) unlocks.
 
-use serde::{Deserialize, Serialize};
-
 use super::{Candidate, Frame};
 use crate::camera::BoxPx;
-use crate::config::{ConfigError, Validate};
-
-/// Target selection settings (`[selection]`).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct SelectorConfig {
-    /// Classes that may be the target; empty = any.
-    pub classes: Vec<String>,
-    /// Gate on the NIS of a box. Default 16.27 (χ², 3 degrees of freedom, p = 0.001).
-    pub max_nis: f64,
-}
-
-impl Default for SelectorConfig {
-    fn default() -> Self {
-        Self { classes: Vec::new(), max_nis: 16.27 }
-    }
-}
-
-impl Validate for SelectorConfig {
-    fn validate(&self, key: &str) -> Result<(), ConfigError> {
-        ConfigError::positive(key, "max_nis", self.max_nis)
-    }
-}
 
 /// Why a box was chosen.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -61,13 +36,15 @@ pub struct Selection {
 
 #[derive(Debug, Clone)]
 pub struct Selector {
-    cfg: SelectorConfig,
+    max_nis: f64,
     locked_id: Option<i64>,
 }
 
 impl Selector {
-    pub fn new(cfg: SelectorConfig) -> Self {
-        Self { cfg, locked_id: None }
+    /// Gates at `max_nis` (the runtime passes the estimator's `nis_gate_box`, so a box the
+    /// selector picks is one the estimator fuses).
+    pub fn new(max_nis: f64) -> Self {
+        Self { max_nis, locked_id: None }
     }
 
     pub fn locked_id(&self) -> Option<i64> {
@@ -79,17 +56,13 @@ impl Selector {
         self.locked_id = None;
     }
 
-    fn eligible(&self, c: &Candidate) -> bool {
-        self.cfg.classes.is_empty() || c.class.as_ref().is_some_and(|k| self.cfg.classes.iter().any(|w| w == k))
-    }
-
     fn candidates<'a>(&'a self, frame: &'a Frame) -> impl Iterator<Item = (usize, &'a Candidate)> + 'a {
-        frame.boxes.iter().enumerate().filter(move |(_, c)| self.eligible(c))
+        frame.boxes.iter().enumerate()
     }
 
     fn locked(&self, frame: &Frame) -> Option<usize> {
         let id = self.locked_id?;
-        frame.boxes.iter().position(|c| self.eligible(c) && c.id == Some(id))
+        frame.boxes.iter().position(|c| c.id == Some(id))
     }
 
     fn lock(&mut self, frame: &Frame, s: Selection) -> Option<Selection> {
@@ -114,7 +87,7 @@ impl Selector {
     /// Choice by the estimator's gate: `nis(box)` is the NIS the box would have (`None` if it
     /// cannot be evaluated, which counts as outside the gate).
     pub fn select_gated(&mut self, frame: &Frame, mut nis: impl FnMut(&BoxPx) -> Option<f64>) -> Option<Selection> {
-        let max = self.cfg.max_nis;
+        let max = self.max_nis;
         let mut in_gate = |c: &Candidate| nis(&c.bbox).filter(|n| n.is_finite() && *n <= max);
         if let Some(index) = self.locked(frame) {
             if let Some(n) = in_gate(&frame.boxes[index]) {
@@ -148,20 +121,29 @@ mod tests {
         move |b| Some(((b.x0 - x) / 10.0).powi(2))
     }
 
+    fn selector() -> Selector {
+        Selector::new(16.27)
+    }
+
     #[test]
-    fn class_filter_and_best_score_without_prediction() {
-        let f = frame(vec![cand(0.0, 0.99, "person", None), cand(100.0, 0.6, "car", None), cand(200.0, 0.8, "car", None)]);
-        let mut s = Selector::new(SelectorConfig { classes: vec!["car".into()], ..Default::default() });
-        let sel = s.select_initial(&f).unwrap();
-        assert_eq!((sel.index, sel.by), (2, SelectedBy::BestScore));
-        let mut any = Selector::new(SelectorConfig::default());
-        assert_eq!(any.select_initial(&f).unwrap().index, 0);
+    fn best_score_without_prediction() {
+        let f = frame(vec![cand(0.0, 0.6, "car", None), cand(100.0, 0.99, "person", None), cand(200.0, 0.8, "car", None)]);
+        let sel = selector().select_initial(&f).unwrap();
+        assert_eq!((sel.index, sel.by), (1, SelectedBy::BestScore));
+    }
+
+    #[test]
+    fn the_gate_is_the_configured_nis() {
+        let f = frame(vec![cand(0.0, 0.9, "car", None)]);
+        let mut tight = Selector::new(3.0);
+        assert!(tight.select_gated(&f, gate(20.0)).is_none(), "NIS 4 > 3");
+        assert_eq!(selector().select_gated(&f, gate(20.0)).unwrap().nis, Some(4.0));
     }
 
     #[test]
     fn nearest_inside_the_gate_or_nothing() {
         let f = frame(vec![cand(0.0, 0.9, "car", None), cand(100.0, 0.5, "car", None)]);
-        let mut s = Selector::new(SelectorConfig::default());
+        let mut s = selector();
         let sel = s.select_gated(&f, gate(90.0)).unwrap();
         assert_eq!((sel.index, sel.by, sel.nis), (1, SelectedBy::NearestInGate, Some(1.0)));
         assert!(s.select_gated(&f, gate(500.0)).is_none(), "all outside the gate");
@@ -169,7 +151,7 @@ mod tests {
 
     #[test]
     fn a_locked_id_is_preferred_while_it_stays_in_the_gate() {
-        let mut s = Selector::new(SelectorConfig::default());
+        let mut s = selector();
         let f1 = frame(vec![cand(0.0, 0.9, "car", Some(7)), cand(60.0, 0.9, "car", Some(8))]);
         assert_eq!(s.select_gated(&f1, gate(0.0)).unwrap().index, 0);
         assert_eq!(s.locked_id(), Some(7));

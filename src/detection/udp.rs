@@ -5,8 +5,8 @@
 //! frame and counts it), or bind anything but the configured address.
 //!
 //! # API
-//! - `UdpSource::bind(cfg, &Intrinsics) -> io::Result<UdpSource>` (binds `cfg.host:cfg.port`;
-//!   port 0 picks a free port, see `local_addr()`)
+//! - `UdpSource::bind(cfg, &Intrinsics) -> io::Result<UdpSource>` (binds `cfg.bind`; port 0
+//!   picks a free port, see `local_addr()`)
 //! - `UdpSource::next_frame(&mut self) -> io::Result<Frame>`: the next valid frame (drops are
 //!   counted); cancel-safe (the only await is the socket's `recv_from`)
 //! - `UdpSource::spawn(self) -> (mpsc::Receiver<Frame>, SourceHandle)`: runs the loop in a
@@ -53,7 +53,8 @@ impl SourceHandle {
 
 impl UdpSource {
     pub async fn bind(cfg: DetectionConfig, intrinsics: &Intrinsics) -> std::io::Result<UdpSource> {
-        let socket = UdpSocket::bind((cfg.host.as_str(), cfg.port)).await?;
+        let addr = cfg.bind_addr().map_err(|e| std::io::Error::new(std::io::ErrorKind::InvalidInput, e.to_string()))?;
+        let socket = UdpSocket::bind(addr).await?;
         Ok(UdpSource { socket, validator: Validator::new(cfg, intrinsics), buf: vec![0; 65_536], socket_errors: 0 })
     }
 

@@ -22,8 +22,9 @@
 //! the crate for CRC, message encoding/decoding and signing only.
 //!
 //! # Public API
-//! - `LinkConfig` (serde, `Validate`), `LinkAddress::parse(url)`
-//! - `open(&LinkConfig) -> Result<(LinkRx, LinkTx), LinkError>`
+//! - `LinkConfig` (the `[link]` section: URL, telemetry rate; serde, `Validate`),
+//!   `LinkAddress::parse(url)`
+//! - `open(&LinkConfig, &AutopilotConfig, &SecurityConfig) -> Result<(LinkRx, LinkTx), LinkError>`
 //! - `LinkRx::recv(&mut self) -> Result<Received, LinkError>`: the next accepted frame,
 //!   decoded, with its exact bytes and receipt time. **Cancel-safe** (its only await is the
 //!   transport read; use it in `tokio::select!`). `counters() -> RxCounters`,
@@ -36,7 +37,6 @@
 //! - `unix_now_us()`, `unix_now_s()`: the companion wall clock used for every timestamp.
 
 use std::net::{IpAddr, Ipv4Addr, Ipv6Addr, SocketAddr};
-use std::path::PathBuf;
 use std::sync::atomic::{AtomicU16, Ordering};
 use std::sync::{Arc, Mutex};
 
@@ -48,8 +48,9 @@ use tokio::net::{TcpStream, UdpSocket};
 
 use super::frame::{FrameParser, ParserStats, RawFrame};
 use super::inbound::{Accepted, InboundCounters, InboundFilter, InboundPolicy, Rejection};
-use super::messages::{Target, AUTOPILOT_COMPONENT_ID, OUR_COMPONENT_ID};
-use super::signing::{load_key, SigningKeyError};
+use super::messages::{Target, OUR_COMPONENT_ID};
+use super::flavour::AutopilotConfig;
+use super::signing::{SecurityConfig, SigningKeyError};
 use crate::config::{ConfigError, Validate};
 
 /// Companion wall clock: microseconds since the UNIX epoch (0 if the clock is before 1970).
@@ -62,51 +63,29 @@ pub fn unix_now_s() -> f64 {
     unix_now_us() as f64 * 1e-6
 }
 
-/// The link section of the configuration (`[link]`).
+/// The `[link]` section: how to reach the autopilot. Who the autopilot is and the signing
+/// policy are the `[autopilot]` (`flavour::AutopilotConfig`) and `[security]`
+/// (`signing::SecurityConfig`) sections, which `open` takes too.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct LinkConfig {
     /// Connection URL (module doc). Default `udpin:0.0.0.0:14540` (PX4 SITL offboard port).
     pub url: String,
-    /// The autopilot's system id; unset: the first autopilot heard (HEARTBEAT with
-    /// autopilot ≠ INVALID from component `autopilot_component_id`).
-    pub autopilot_system_id: Option<u8>,
-    /// The autopilot's component id. Default 1.
-    pub autopilot_component_id: u8,
-    /// MAVLink 2 signing key file (32 raw bytes or 64 hex characters); unset: no signing.
-    pub signing_key_file: Option<PathBuf>,
-    /// Drop every unsigned incoming frame (needs `signing_key_file`). Default false.
-    pub require_signed: bool,
-    /// Link id in our signatures. Default 0.
-    pub signing_link_id: u8,
+    /// Rate asked of ATTITUDE and LOCAL_POSITION_NED with MAV_CMD_SET_MESSAGE_INTERVAL (Hz);
+    /// 0 sends no request (the autopilot's own stream settings apply). Default 50.
+    pub telemetry_rate_hz: f64,
 }
 
 impl Default for LinkConfig {
     fn default() -> Self {
-        Self {
-            url: "udpin:0.0.0.0:14540".into(),
-            autopilot_system_id: None,
-            autopilot_component_id: AUTOPILOT_COMPONENT_ID,
-            signing_key_file: None,
-            require_signed: false,
-            signing_link_id: 0,
-        }
+        Self { url: "udpin:0.0.0.0:14540".into(), telemetry_rate_hz: 50.0 }
     }
 }
 
 impl Validate for LinkConfig {
     fn validate(&self, key: &str) -> Result<(), ConfigError> {
         LinkAddress::parse(&self.url).map_err(|reason| ConfigError::new(ConfigError::key(key, "url"), reason))?;
-        if self.require_signed && self.signing_key_file.is_none() {
-            return Err(ConfigError::new(
-                ConfigError::key(key, "require_signed"),
-                "needs `signing_key_file`: without a key no frame can be verified",
-            ));
-        }
-        if self.autopilot_system_id == Some(0) {
-            return Err(ConfigError::new(ConfigError::key(key, "autopilot_system_id"), "0 is the broadcast id, not a system"));
-        }
-        Ok(())
+        ConfigError::in_range(key, "telemetry_rate_hz", self.telemetry_rate_hz, 0.0, 1000.0)
     }
 }
 
@@ -337,26 +316,27 @@ async fn open_transport(addr: &LinkAddress, url: &str) -> Result<(RxTransport, T
     })
 }
 
-/// Opens the link described by `cfg` (loads the signing key, opens the transport).
-pub async fn open(cfg: &LinkConfig) -> Result<(LinkRx, LinkTx), LinkError> {
-    let addr = LinkAddress::parse(&cfg.url).map_err(LinkError::Url)?;
-    let signing = match &cfg.signing_key_file {
-        Some(path) => {
-            let key = load_key(path)?;
-            let config = SigningConfig::new(key, cfg.signing_link_id, true, !cfg.require_signed);
-            Some(Arc::new(SigningData::from_config(config)))
-        }
-        None => None,
-    };
-    let (rx_t, tx_t) = open_transport(&addr, &cfg.url).await?;
+/// Opens the link: the transport of `link`, the inbound policy of `autopilot` and
+/// `security` (loads the signing key).
+pub async fn open(
+    link: &LinkConfig,
+    autopilot: &AutopilotConfig,
+    security: &SecurityConfig,
+) -> Result<(LinkRx, LinkTx), LinkError> {
+    let addr = LinkAddress::parse(&link.url).map_err(LinkError::Url)?;
+    let signing = security.load_key()?.map(|key| {
+        let config = SigningConfig::new(key, security.link_id, true, !security.require_signed);
+        Arc::new(SigningData::from_config(config))
+    });
+    let (rx_t, tx_t) = open_transport(&addr, &link.url).await?;
     let shared = Arc::new(Shared {
-        autopilot: AtomicU16::new(cfg.autopilot_system_id.map_or(NO_AUTOPILOT, u16::from)),
+        autopilot: AtomicU16::new(autopilot.system().map_or(NO_AUTOPILOT, u16::from)),
         peer: Mutex::new(None),
     });
     let policy = InboundPolicy {
-        autopilot_system_id: cfg.autopilot_system_id,
-        autopilot_component_id: cfg.autopilot_component_id,
-        require_signed: cfg.require_signed,
+        autopilot_system_id: autopilot.system(),
+        autopilot_component_id: autopilot.component_id,
+        require_signed: security.require_signed,
     };
     let rx = LinkRx {
         transport: rx_t,
@@ -371,8 +351,8 @@ pub async fn open(cfg: &LinkConfig) -> Result<(LinkRx, LinkTx), LinkError> {
         transport: tx_t,
         shared,
         signing,
-        configured_system: cfg.autopilot_system_id,
-        autopilot_component: cfg.autopilot_component_id,
+        configured_system: autopilot.system(),
+        autopilot_component: autopilot.component_id,
         seq: 0,
         counters: TxCounters::default(),
     };
@@ -540,9 +520,13 @@ mod tests {
     #[test]
     fn config_validation() {
         assert!(LinkConfig::default().validate("link").is_ok());
-        let e = LinkConfig { require_signed: true, ..Default::default() }.validate("link").unwrap_err();
-        assert_eq!(e.key, "link.require_signed");
+        let e = SecurityConfig { require_signed: true, ..Default::default() }.validate("security").unwrap_err();
+        assert_eq!(e.key, "security.require_signed");
         let e = LinkConfig { url: "nope".into(), ..Default::default() }.validate("link").unwrap_err();
         assert_eq!(e.key, "link.url");
+        let e = LinkConfig { telemetry_rate_hz: -1.0, ..Default::default() }.validate("link").unwrap_err();
+        assert_eq!(e.key, "link.telemetry_rate_hz");
+        let e = AutopilotConfig { component_id: 0, ..Default::default() }.validate("autopilot").unwrap_err();
+        assert_eq!(e.key, "autopilot.component_id");
     }
 }

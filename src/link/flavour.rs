@@ -12,6 +12,8 @@
 //! - `Autopilot::mode_params(ModeRequest) -> (f32, f32, f32)` (param1..3 of DO_SET_MODE) and
 //!   `Autopilot::custom_mode_for(ModeRequest) -> u32` (what the HEARTBEAT shows once switched)
 //! - `px4_custom_mode(main, sub) -> u32`, `px4_decode(custom_mode) -> (main, sub)`
+//! - `AutopilotConfig` (the `[autopilot]` section: flavour, system id, component id),
+//!   `FlavourChoice`
 //!
 //! # Facts (notes/mavlink.md §2, §3)
 //! - PX4: `custom_mode = main << 16 | sub << 24`; OFFBOARD is main 6 (0x0006_0000 = 393216).
@@ -23,6 +25,9 @@
 
 use mavlink::dialects::ardupilotmega::MavAutopilot;
 use serde::{Deserialize, Serialize};
+
+use super::messages::AUTOPILOT_COMPONENT_ID;
+use crate::config::{ConfigError, Validate};
 
 /// PX4 main modes.
 pub mod px4 {
@@ -67,6 +72,65 @@ pub enum Autopilot {
     Px4,
     #[serde(alias = "ardupilotmega")]
     ArduPilot,
+}
+
+/// Which autopilot the vehicle runs, as configured.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum FlavourChoice {
+    /// From HEARTBEAT.autopilot (MAV_AUTOPILOT_PX4 or MAV_AUTOPILOT_ARDUPILOTMEGA).
+    #[default]
+    Auto,
+    Px4,
+    Ardupilot,
+}
+
+/// The `[autopilot]` section: which autopilot boxtrack serves.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct AutopilotConfig {
+    /// `auto`, `px4` or `ardupilot`. Default `auto`.
+    pub flavour: FlavourChoice,
+    /// The vehicle's MAVLink system id; 0 = the first autopilot heard (HEARTBEAT with
+    /// autopilot ≠ INVALID from `component_id`), locked for the run. Frames from any other
+    /// system are dropped and counted. Default 0.
+    pub system_id: u8,
+    /// The autopilot's component id. Default 1 (MAV_COMP_ID_AUTOPILOT1).
+    pub component_id: u8,
+}
+
+impl Default for AutopilotConfig {
+    fn default() -> Self {
+        Self { flavour: FlavourChoice::Auto, system_id: 0, component_id: AUTOPILOT_COMPONENT_ID }
+    }
+}
+
+impl Validate for AutopilotConfig {
+    fn validate(&self, key: &str) -> Result<(), ConfigError> {
+        if self.component_id == 0 {
+            return Err(ConfigError::new(
+                ConfigError::key(key, "component_id"),
+                "0 is the broadcast id, not a component (the autopilot is normally 1)",
+            ));
+        }
+        Ok(())
+    }
+}
+
+impl AutopilotConfig {
+    /// The configured system id, `None` for "the first autopilot heard".
+    pub fn system(&self) -> Option<u8> {
+        (self.system_id != 0).then_some(self.system_id)
+    }
+
+    /// The flavour forced by the configuration, `None` for `auto`.
+    pub fn forced(&self) -> Option<Autopilot> {
+        match self.flavour {
+            FlavourChoice::Auto => None,
+            FlavourChoice::Px4 => Some(Autopilot::Px4),
+            FlavourChoice::Ardupilot => Some(Autopilot::ArduPilot),
+        }
+    }
 }
 
 /// A mode boxtrack may ask for.

@@ -1,6 +1,7 @@
-//! The MAVLink 2 signing key.
+//! MAVLink 2 signing: the `[security]` section and the key.
 //!
-//! Owns: reading and checking the key file. Must never: log the key or any part of it.
+//! Owns: `SecurityConfig` (key file, whether unsigned input is dropped, our link id),
+//! reading and checking the key file. Must never: log the key or any part of it.
 //!
 //! # Key file format
 //! Either exactly **32 raw bytes**, or **64 hexadecimal characters** (upper or lower case,
@@ -9,9 +10,51 @@
 //! `printf %s 'passphrase' | sha256sum | cut -c1-64 > key.hex`.
 //!
 //! # Public API
+//! - `SecurityConfig { signing_key_file, require_signed, link_id }` (serde, `Validate`),
+//!   `SecurityConfig::load_key() -> Result<Option<[u8; 32]>, SigningKeyError>`
 //! - `load_key(path) -> Result<[u8; 32], SigningKeyError>`, `parse_key(&[u8])`
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::config::{ConfigError, Validate};
+
+/// The `[security]` section.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(deny_unknown_fields, default)]
+pub struct SecurityConfig {
+    /// MAVLink 2 signing key file (32 raw bytes or 64 hex characters, module doc). With a
+    /// key, every frame we send is signed and signed frames we receive must verify. Default
+    /// none (no signing).
+    pub signing_key_file: Option<PathBuf>,
+    /// Drop every unsigned incoming frame (MAVLink 1 included). Needs the key. Default false.
+    pub require_signed: bool,
+    /// The link id in our signatures. Default 0.
+    pub link_id: u8,
+}
+
+impl Validate for SecurityConfig {
+    fn validate(&self, key: &str) -> Result<(), ConfigError> {
+        if self.require_signed && self.signing_key_file.is_none() {
+            return Err(ConfigError::new(
+                ConfigError::key(key, "require_signed"),
+                "needs `signing_key_file`: without a key no frame can be verified",
+            ));
+        }
+        if self.signing_key_file.as_ref().is_some_and(|p| p.as_os_str().is_empty()) {
+            return Err(ConfigError::new(ConfigError::key(key, "signing_key_file"), "must not be empty"));
+        }
+        Ok(())
+    }
+}
+
+impl SecurityConfig {
+    /// The key, if a key file is configured (read and checked now).
+    pub fn load_key(&self) -> Result<Option<[u8; 32]>, SigningKeyError> {
+        self.signing_key_file.as_deref().map(load_key).transpose()
+    }
+}
 
 #[derive(Debug, thiserror::Error)]
 pub enum SigningKeyError {

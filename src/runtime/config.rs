@@ -1,10 +1,13 @@
 //! The configuration of `boxtrack run`: one TOML file, one section per part.
 //!
-//! Owns: the file's layout (`RunConfig`), the sections that belong to the runtime (`link`,
-//! `autopilot`, `camera`, `runtime`, `detection`, `tlog`, `security`), their defaults and
-//! validation, and the command-line overrides. The `estimator`, `controller`, `envelope`
-//! and `body_rate` sections are the types of their own modules. Must never: open sockets or
-//! touch the vehicle; reading the file is the caller's (`commands::run`, `check_config`).
+//! Owns: the file's layout (`RunConfig`), the sections that belong to the runtime (`camera`,
+//! `runtime`, `tlog`), their defaults and validation, and the command-line overrides. Every
+//! other section is the type of the module that uses it, so each setting exists once:
+//! `link` = `link::connection::LinkConfig`, `autopilot` = `link::flavour::AutopilotConfig`,
+//! `security` = `link::signing::SecurityConfig`, `detection` = `detection::DetectionConfig`,
+//! `estimator`, `controller`, `envelope`, `body_rate` = the estimator's and controller's.
+//! Must never: open sockets or touch the vehicle; reading the file is the caller's
+//! (`commands::run`, `check_config`).
 
 use std::path::PathBuf;
 
@@ -15,8 +18,12 @@ use crate::camera::Intrinsics;
 use crate::config::{parse_toml, ConfigError, Validate};
 use crate::controller::body_rate::BodyRateConfig;
 use crate::controller::{ControllerConfig, EnvelopeConfig};
+use crate::detection::{DetectionConfig, DetectionSource};
 use crate::estimator::EstimatorConfig;
 use crate::geometry::CameraMount;
+use crate::link::connection::LinkConfig;
+use crate::link::flavour::AutopilotConfig;
+use crate::link::signing::SecurityConfig;
 
 use super::supervisor::{EngageMode, LostAction, SupervisorConfig};
 
@@ -76,6 +83,7 @@ impl RunConfig {
             })?;
             self.detection.source = DetectionSource::Udp;
             self.detection.bind = bind.to_owned();
+            self.detection.bind_addr().map_err(|e| ConfigError::new("--detections", e.reason))?;
         }
         if let Some(p) = &o.tlog {
             self.tlog.path = Some(p.clone());
@@ -94,91 +102,6 @@ pub struct Overrides {
     pub detections: Option<String>,
     pub tlog: Option<PathBuf>,
     pub dry_run: bool,
-}
-
-/// `[link]`: how to reach the autopilot.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct LinkConfig {
-    /// `udpin:HOST:PORT` (listen; replies to the last peer), `udpout:HOST:PORT`,
-    /// `tcpout:HOST:PORT` or `serial:DEVICE:BAUD`. Default `udpin:0.0.0.0:14540`, where PX4
-    /// SITL's offboard link sends.
-    pub url: String,
-    /// Rate requested for ATTITUDE and LOCAL_POSITION_NED with MAV_CMD_SET_MESSAGE_INTERVAL
-    /// (Hz); 0 sends no request (the autopilot's stream settings apply). Default 50.
-    pub telemetry_rate_hz: f64,
-}
-
-impl Default for LinkConfig {
-    fn default() -> Self {
-        Self { url: "udpin:0.0.0.0:14540".into(), telemetry_rate_hz: 50.0 }
-    }
-}
-
-impl Validate for LinkConfig {
-    fn validate(&self, key: &str) -> Result<(), ConfigError> {
-        validate_link_url(&self.url).map_err(|r| ConfigError::new(ConfigError::key(key, "url"), r))?;
-        ConfigError::in_range(key, "telemetry_rate_hz", self.telemetry_rate_hz, 0.0, 1000.0)
-    }
-}
-
-fn validate_link_url(url: &str) -> Result<(), String> {
-    let (scheme, rest) = url.split_once(':').ok_or_else(|| format!("expected SCHEME:ADDRESS, got {url:?}"))?;
-    let (addr, last) = rest.rsplit_once(':').ok_or_else(|| format!("expected {scheme}:HOST:PORT, got {url:?}"))?;
-    match scheme {
-        "udpin" | "udpout" | "tcpout" | "tcpin" => {
-            if addr.is_empty() {
-                return Err(format!("missing host in {url:?}"));
-            }
-            last.parse::<u16>().map(|_| ()).map_err(|_| format!("bad port {last:?} in {url:?}"))
-        }
-        "serial" => {
-            if addr.is_empty() {
-                return Err(format!("missing device in {url:?}"));
-            }
-            match last.parse::<u32>() {
-                Ok(b) if b > 0 => Ok(()),
-                _ => Err(format!("bad baud rate {last:?} in {url:?}")),
-            }
-        }
-        other => Err(format!("unknown link scheme {other:?} (udpin, udpout, tcpout, tcpin, serial)")),
-    }
-}
-
-/// Which autopilot the vehicle runs.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
-#[serde(rename_all = "lowercase")]
-pub enum FlavourChoice {
-    /// From HEARTBEAT.autopilot (MAV_AUTOPILOT_PX4 or MAV_AUTOPILOT_ARDUPILOTMEGA).
-    #[default]
-    Auto,
-    Px4,
-    Ardupilot,
-}
-
-/// `[autopilot]`: which system boxtrack serves.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct AutopilotConfig {
-    /// `auto`, `px4` or `ardupilot`. Default `auto`.
-    pub flavour: FlavourChoice,
-    /// The vehicle's MAVLink system id; 0 = the first autopilot heard. Telemetry and command
-    /// acknowledgements from any other system are ignored (and counted). Default 0.
-    pub system_id: u8,
-    /// The autopilot's component id; 0 = the first autopilot component heard. Default 1.
-    pub component_id: u8,
-}
-
-impl Default for AutopilotConfig {
-    fn default() -> Self {
-        Self { flavour: FlavourChoice::Auto, system_id: 0, component_id: 1 }
-    }
-}
-
-impl Validate for AutopilotConfig {
-    fn validate(&self, _key: &str) -> Result<(), ConfigError> {
-        Ok(())
-    }
 }
 
 /// `[camera]`: intrinsics and how the camera is fixed to the body.
@@ -330,118 +253,56 @@ impl RuntimeConfig {
     }
 }
 
-/// Where boxes come from.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
-#[serde(rename_all = "lowercase")]
-pub enum DetectionSource {
-    /// JSON datagrams on `bind`.
-    #[default]
-    Udp,
-    /// CAMERA_TRACKING_IMAGE_STATUS from a camera component of the vehicle.
-    Camera,
-}
-
-/// `[detection]`.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct DetectionConfig {
-    /// `udp` or `camera`. Default `udp`.
-    pub source: DetectionSource,
-    /// HOST:PORT the UDP source binds. Default `127.0.0.1:5010` (this machine only).
-    pub bind: String,
-    /// Classes accepted; empty accepts any. Default empty.
-    pub classes: Vec<String>,
-    /// Boxes captured longer ago than this (s) are dropped. Default 0.25.
-    pub stale_s: f64,
-    /// Component id of the camera for `camera`; 0 = any component of the vehicle. Default 0.
-    pub camera_component: u8,
-}
-
-impl Default for DetectionConfig {
-    fn default() -> Self {
-        Self {
-            source: DetectionSource::Udp,
-            bind: "127.0.0.1:5010".into(),
-            classes: Vec::new(),
-            stale_s: 0.25,
-            camera_component: 0,
-        }
-    }
-}
-
-impl Validate for DetectionConfig {
-    fn validate(&self, key: &str) -> Result<(), ConfigError> {
-        if self.source == DetectionSource::Udp && self.bind.parse::<std::net::SocketAddr>().is_err() {
-            return Err(ConfigError::new(
-                ConfigError::key(key, "bind"),
-                format!("expected IP:PORT (e.g. 127.0.0.1:5010), got {:?}", self.bind),
-            ));
-        }
-        ConfigError::in_range(key, "stale_s", self.stale_s, 0.001, 10.0)
-    }
-}
-
-/// `[tlog]`.
+/// `[tlog]`: the flight record.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
 #[serde(deny_unknown_fields, default)]
 pub struct TlogConfig {
-    /// File to write (created or truncated); none = no log. Default none.
+    /// File to write; none = no log. `{utc}` in the name is replaced by the start time
+    /// (`20261213T101502Z`), so every run gets its own file. An existing file is never
+    /// overwritten: `run` refuses to start, naming it. Default none.
     pub path: Option<PathBuf>,
 }
 
+/// What `{utc}` in `[tlog] path` becomes.
+pub const TLOG_TIME_PLACEHOLDER: &str = "{utc}";
+
 impl Validate for TlogConfig {
     fn validate(&self, key: &str) -> Result<(), ConfigError> {
-        if self.path.as_ref().is_some_and(|p| p.as_os_str().is_empty()) {
+        let Some(p) = &self.path else { return Ok(()) };
+        if p.as_os_str().is_empty() {
             return Err(ConfigError::new(ConfigError::key(key, "path"), "must not be empty"));
         }
         Ok(())
     }
 }
 
-/// `[security]`.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
-#[serde(deny_unknown_fields, default)]
-pub struct SecurityConfig {
-    /// MAVLink 2 signing key: a file holding 64 hex digits (the 32-byte secret). With a key,
-    /// outgoing frames are signed. Default none.
-    pub signing_key_file: Option<PathBuf>,
-    /// Drop unsigned (and badly signed) incoming frames. Needs a key. Default false.
-    pub require_signed: bool,
-    /// The signing link id of this end. Default 0.
-    pub link_id: u8,
-}
-
-impl Validate for SecurityConfig {
-    fn validate(&self, key: &str) -> Result<(), ConfigError> {
-        if self.require_signed && self.signing_key_file.is_none() {
-            return Err(ConfigError::new(
-                ConfigError::key(key, "require_signed"),
-                "needs security.signing_key_file",
-            ));
+impl TlogConfig {
+    /// The file to create for a run started at `start_unix_s` (`{utc}` filled in).
+    pub fn resolve(&self, start_unix_s: f64) -> Option<PathBuf> {
+        let p = self.path.as_ref()?;
+        match p.to_str() {
+            Some(s) if s.contains(TLOG_TIME_PLACEHOLDER) => {
+                Some(PathBuf::from(s.replace(TLOG_TIME_PLACEHOLDER, &utc_stamp(start_unix_s))))
+            }
+            _ => Some(p.clone()),
         }
-        Ok(())
     }
 }
 
-impl SecurityConfig {
-    /// Reads the key file: 64 hex digits, whitespace around them ignored.
-    pub fn read_key(&self) -> Result<Option<[u8; 32]>, ConfigError> {
-        let Some(path) = &self.signing_key_file else { return Ok(None) };
-        let err = |r: String| ConfigError::new("security.signing_key_file", r);
-        let text = std::fs::read_to_string(path).map_err(|e| err(format!("cannot read {}: {e}", path.display())))?;
-        parse_hex_key(text.trim()).map(Some).map_err(err)
-    }
-}
-
-fn parse_hex_key(hex: &str) -> Result<[u8; 32], String> {
-    if hex.len() != 64 || !hex.is_ascii() {
-        return Err(format!("expected 64 hex digits (32 bytes), got {} characters", hex.chars().count()));
-    }
-    let mut key = [0u8; 32];
-    for (i, b) in key.iter_mut().enumerate() {
-        *b = u8::from_str_radix(&hex[2 * i..2 * i + 2], 16).map_err(|_| format!("not hex at character {}", 2 * i + 1))?;
-    }
-    Ok(key)
+/// `YYYYMMDDTHHMMSSZ` for a UNIX time (civil-from-days, proleptic Gregorian).
+pub fn utc_stamp(unix_s: f64) -> String {
+    let secs = unix_s.max(0.0).floor() as i64;
+    let (days, sod) = (secs.div_euclid(86_400), secs.rem_euclid(86_400));
+    let z = days + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z - era * 146_097;
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let day = doy - (153 * mp + 2) / 5 + 1;
+    let month = if mp < 10 { mp + 3 } else { mp - 9 };
+    let year = yoe + era * 400 + i64::from(month <= 2);
+    format!("{year:04}{month:02}{day:02}T{:02}{:02}{:02}Z", sod / 3600, sod % 3600 / 60, sod % 60)
 }
 
 #[cfg(test)]
@@ -482,6 +343,12 @@ mod tests {
         assert_eq!(key_of("[link]\nurl = \"http://x:1\"\n"), "link.url");
         assert_eq!(key_of("[link]\nurl = \"udpin:0.0.0.0:99999\"\n"), "link.url");
         assert_eq!(key_of("[link]\nurl = \"serial:/dev/ttyS0:0\"\n"), "link.url");
+        assert_eq!(key_of("[link]\ntelemetry_rate_hz = -1\n"), "link.telemetry_rate_hz");
+        assert_eq!(key_of("[autopilot]\ncomponent_id = 0\n"), "autopilot.component_id");
+        assert_eq!(key_of("[detection]\nsource = \"radar\"\n"), "detection.source");
+        assert_eq!(key_of("[detection]\nmax_age_s = 0\n"), "detection.max_age_s");
+        assert_eq!(key_of("[detection]\nstale_s = 0.2\n"), "detection.stale_s");
+        assert_eq!(key_of("[tlog]\npath = \"\"\n"), "tlog.path");
         assert_eq!(key_of("[autopilot]\nflavour = \"inav\"\n"), "autopilot.flavour");
         assert_eq!(key_of("[autopilot]\nsystem_id = 300\n"), "autopilot.system_id");
         assert_eq!(key_of("[detection]\nbind = \"localhost\"\n"), "detection.bind");
@@ -515,10 +382,15 @@ mod tests {
     }
 
     #[test]
-    fn signing_keys_are_64_hex_digits() {
-        let k = parse_hex_key(&"0f".repeat(32)).unwrap();
-        assert_eq!(k, [0x0f; 32]);
-        assert!(parse_hex_key("abc").is_err());
-        assert!(parse_hex_key(&"zz".repeat(32)).is_err());
+    fn tlog_names_take_the_start_time() {
+        assert_eq!(utc_stamp(0.0), "19700101T000000Z");
+        assert_eq!(utc_stamp(951_782_400.0), "20000229T000000Z");
+        assert_eq!(utc_stamp(1_765_584_000.9), "20251213T000000Z");
+        assert_eq!(utc_stamp(4_107_542_399.0), "21000228T235959Z");
+        let t = TlogConfig { path: Some("logs/flight-{utc}.tlog".into()) };
+        assert_eq!(t.resolve(0.0), Some(PathBuf::from("logs/flight-19700101T000000Z.tlog")));
+        let fixed = TlogConfig { path: Some("a.tlog".into()) };
+        assert_eq!(fixed.resolve(0.0), Some(PathBuf::from("a.tlog")));
+        assert_eq!(TlogConfig::default().resolve(0.0), None);
     }
 }

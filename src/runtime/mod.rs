@@ -7,9 +7,7 @@
 
 pub mod config;
 pub mod live;
-mod record;
 pub mod supervisor;
-mod transport;
 
 pub use config::RunConfig;
-pub use live::{run, start, RunError, RunHandle, Summary};
+pub use live::{run, start, Latency, RunError, RunHandle, Summary};

@@ -16,6 +16,16 @@
 //! - A latch is released only by the operator: a heartbeat in offboard/GUIDED that follows a
 //!   heartbeat in another mode (an edge boxtrack did not request). Then boxtrack commands
 //!   again. It never sends a mode request after a latch.
+//! - While latched (except at shutdown), and only while the heartbeat shows a mode *other*
+//!   than offboard/GUIDED, the tick sends `Command::ProofOfLife`: exactly zero velocity and
+//!   yaw rate. Autopilots ignore setpoints outside offboard/GUIDED, so this moves nothing,
+//!   but PX4 refuses a switch into offboard without a live stream: with it the operator can
+//!   re-engage deliberately. While the vehicle is in offboard/GUIDED and latched (lost
+//!   action `none`, or the link came back with the vehicle still in GUIDED) nothing is
+//!   sent, since there a setpoint would fly and the autopilot's own timeout must apply.
+//!   Boxes never trigger a setpoint while latched. On `Status::Engaged` / `Status::Rearmed`
+//!   the driver forgets its slew state, so the first tracking setpoint starts from the
+//!   vehicle's own velocity.
 //! - `engage = auto` requests offboard/GUIDED once, after streaming for `engage_stream_s`
 //!   with the vehicle armed, retrying `mode_attempts` times (confirmation from the heartbeat
 //!   only), then gives up (still streaming, so the operator can engage by hand).
@@ -84,6 +94,9 @@ pub enum Command {
     Track,
     /// Zero velocity and zero yaw rate (through the envelope).
     Hold,
+    /// Exactly zero velocity and yaw rate, not slewed: the latched stream outside
+    /// offboard/GUIDED that only keeps PX4 willing to accept the operator's switch.
+    ProofOfLife,
 }
 
 /// Link and target phase: the states reported to the GCS.
@@ -323,6 +336,14 @@ impl Supervisor {
         self.phase != Phase::WaitingForLink && !matches!(self.engagement, Engagement::Latched(_))
     }
 
+    /// Whether the latched proof-of-life stream flows now: latched (not for shutdown), link
+    /// up, and the vehicle in a mode that ignores setpoints.
+    pub fn proof_of_life(&self) -> bool {
+        let latched = matches!(self.engagement, Engagement::Latched(l) if l != Latch::Shutdown);
+        let ignored = self.mode.is_some_and(|m| m != VehicleMode::Guided);
+        latched && ignored && self.phase != Phase::WaitingForLink
+    }
+
     /// Whether the vehicle is flown by boxtrack's setpoints.
     pub fn engaged(&self) -> bool {
         self.engagement == Engagement::Engaged && self.phase != Phase::WaitingForLink
@@ -454,12 +475,17 @@ impl Supervisor {
         let period = self.cfg.control_period_s;
         let boxes_driving = self.last_box_setpoint_s.is_some_and(|t| now_s - t < 1.25 * period);
         let recent = self.last_setpoint_s.is_some_and(|t| now_s - t < 0.5 * period);
-        if self.commanding() && !recent && !boxes_driving {
+        if recent || boxes_driving {
+            return;
+        }
+        if self.commanding() {
             let cmd = match self.phase {
                 Phase::Tracking | Phase::Coasting => Command::Track,
                 _ => Command::Hold,
             };
             self.send(now_s, cmd, out);
+        } else if self.proof_of_life() {
+            self.send(now_s, Command::ProofOfLife, out);
         }
     }
 
@@ -641,6 +667,13 @@ mod tests {
         fn setpoints_since(&self, t0: f64) -> usize {
             self.since(t0).filter(|a| matches!(a, Action::SendSetpoint(_))).count()
         }
+        /// Setpoints other than the latched proof of life.
+        fn commands_since(&self, t0: f64) -> usize {
+            self.since(t0).filter(|a| matches!(a, Action::SendSetpoint(Command::Track | Command::Hold))).count()
+        }
+        fn proof_of_life_since(&self, t0: f64) -> usize {
+            self.since(t0).filter(|a| *a == Action::SendSetpoint(Command::ProofOfLife)).count()
+        }
         fn requests_since(&self, t0: f64) -> Vec<ModeGoal> {
             self.since(t0).filter_map(|a| if let Action::RequestMode(g) = a { Some(g) } else { None }).collect()
         }
@@ -775,7 +808,8 @@ mod tests {
         assert!(a.contains(&Action::Status(Status::Latched(Latch::LostAction))));
         let t0 = r.t;
         r.run(5.0, Some(VehicleMode::Land), false);
-        assert_eq!(r.setpoints_since(t0), 0);
+        assert_eq!(r.commands_since(t0), 0, "landing is the autopilot's");
+        assert!(r.proof_of_life_since(t0) > 200, "zeros that LAND ignores, so the operator can take over");
         assert!(r.requests_since(t0).is_empty());
     }
 
@@ -881,7 +915,7 @@ mod tests {
         assert!(a.contains(&Action::Status(Status::Latched(Latch::Override))));
         let t0 = r.t;
         r.run(10.0, Some(VehicleMode::Other(7)), true);
-        assert_eq!(r.setpoints_since(t0), 0);
+        assert_eq!(r.commands_since(t0), 0);
         assert!(r.requests_since(t0).is_empty());
     }
 
@@ -898,11 +932,16 @@ mod tests {
             assert!(a.contains(&Action::Status(Status::Latched(Latch::Override))));
             assert!(!a.iter().any(|x| matches!(x, Action::SendSetpoint(_) | Action::RequestMode(_))));
             let t0 = r.t;
-            // Boxes, loss, the lost timer, many heartbeats: nothing goes out.
+            // Boxes, loss, the lost timer, many heartbeats: nothing but the proof of life,
+            // one per tick (boxes do not add any).
             r.run(5.0, Some(VehicleMode::Other(2)), true);
             r.run(10.0, Some(VehicleMode::Other(2)), false);
-            assert_eq!(r.setpoints_since(t0), 0, "{engage:?}");
+            assert_eq!(r.commands_since(t0), 0, "{engage:?}");
             assert!(r.requests_since(t0).is_empty(), "{engage:?}");
+            // 750 ticks: at most one each (boxes add none), and none missing but the tick
+            // right after the last box's setpoint.
+            let n = r.proof_of_life_since(t0);
+            assert!((749..=750).contains(&n), "{engage:?}: {n}");
         }
     }
 
@@ -911,10 +950,39 @@ mod tests {
         let mut r = engaged_manual(LostAction::Hold);
         r.hb(OTHER);
         assert_eq!(r.sup.engagement(), Engagement::Latched(Latch::Override));
+        r.t += DT;
+        assert!(r.ev(Event::Tick).contains(&Action::SendSetpoint(Command::ProofOfLife)));
         let a = r.hb(VehicleMode::Guided);
         assert!(a.contains(&Action::Status(Status::Rearmed)));
         r.t += DT;
         assert!(r.ev(Event::Tick).contains(&Action::SendSetpoint(Command::Hold)));
+        // Tracking resumes on the next box.
+        assert!(r.ev(Event::Detection).contains(&Action::SendSetpoint(Command::Track)));
+    }
+
+    #[test]
+    fn latched_in_offboard_is_silent_until_the_autopilot_leaves_it() {
+        let mut r = engaged_manual(LostAction::None);
+        r.run(0.5, Some(VehicleMode::Guided), true);
+        r.run(3.5, Some(VehicleMode::Guided), false);
+        assert_eq!(r.sup.engagement(), Engagement::Latched(Latch::LostAction));
+        let t0 = r.t;
+        // Still in offboard: a setpoint would fly, so nothing (the offboard-loss failsafe).
+        r.run(2.0, Some(VehicleMode::Guided), true);
+        assert_eq!(r.setpoints_since(t0), 0);
+        // The failsafe switches to another mode: the proof of life starts, boxes or not.
+        r.hb(OTHER);
+        let t1 = r.t;
+        r.run(1.0, Some(OTHER), true);
+        assert_eq!(r.commands_since(t1), 0);
+        assert_eq!(r.proof_of_life_since(t1), 50);
+        assert!(r.requests_since(0.0).is_empty());
+        // The operator switches back: engaged, commanding again.
+        assert!(r.hb(VehicleMode::Guided).contains(&Action::Status(Status::Rearmed)));
+        let t2 = r.t;
+        r.run(0.2, Some(VehicleMode::Guided), true);
+        assert_eq!(r.proof_of_life_since(t2), 0);
+        assert!(r.commands_since(t2) >= 10);
     }
 
     #[test]
@@ -934,8 +1002,10 @@ mod tests {
         r.run(5.0, Some(VehicleMode::Guided), true);
         assert_eq!(r.setpoints_since(t0), 0);
         assert_eq!(r.sup.engagement(), Engagement::Latched(Latch::LinkLost));
-        // The operator switches away and back: engaged again.
+        // The operator switches away (the proof of life starts) and back: engaged again.
         r.hb(OTHER);
+        r.t += DT;
+        assert!(r.ev(Event::Tick).contains(&Action::SendSetpoint(Command::ProofOfLife)));
         r.hb(VehicleMode::Guided);
         assert!(r.sup.engaged());
     }
@@ -949,7 +1019,7 @@ mod tests {
         r.hb(OTHER);
         r.run(10.0, Some(OTHER), false);
         assert!(r.requests_since(0.0).is_empty());
-        assert_eq!(r.setpoints_since(4.1), 0);
+        assert_eq!(r.commands_since(4.1), 0);
     }
 
     #[test]

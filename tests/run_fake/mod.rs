@@ -217,10 +217,26 @@ impl FakeAutopilot {
         }
     }
 
-    /// The pilot switches the mode (and the heartbeat says so at once).
-    pub async fn pilot_sets_mode(&self, custom_mode: u32) {
+    /// The pilot switches the mode (and the heartbeat says so at once). Like PX4, the fake
+    /// refuses a switch into offboard without a live setpoint stream; returns whether the
+    /// mode changed.
+    pub async fn pilot_sets_mode(&self, custom_mode: u32) -> bool {
+        let refused = {
+            let s = self.inner.state.lock().unwrap();
+            self.inner.cfg.flavour == Flavour::Px4 && is_offboard(&self.inner.cfg, custom_mode) && !stream_live(&s)
+        };
+        if refused {
+            return false;
+        }
         set_mode(&self.inner, custom_mode, false);
         send_heartbeat(&self.inner).await;
+        true
+    }
+
+    /// Sends a message as another component of the vehicle's system (a camera: 100).
+    pub async fn send_from_component(&self, component_id: u8, msg: &MavMessage) {
+        let header = MavHeader { component_id, ..self.header() };
+        self.send_as(header, msg, self.inner.signing.is_some()).await;
     }
 
     pub fn set_heartbeats(&self, on: bool) {
@@ -453,6 +469,11 @@ fn respond(inner: &Inner, s: &mut State, msg: &MavMessage) -> Option<(MavMessage
     }
 }
 
+/// PX4 refuses offboard without a setpoint stream (offboardCheck.cpp, COM_OF_LOSS_T).
+fn stream_live(s: &State) -> bool {
+    s.last_setpoint.is_some_and(|t| t.elapsed() < Duration::from_millis(500))
+}
+
 fn mode_request(cfg: &FakeConfig, s: &State, c: &apm::COMMAND_LONG_DATA) -> (apm::MavResult, Option<u32>) {
     if !cfg.accept_mode_requests || c.param1 != 1.0 {
         return (apm::MavResult::MAV_RESULT_DENIED, None);
@@ -461,9 +482,7 @@ fn mode_request(cfg: &FakeConfig, s: &State, c: &apm::COMMAND_LONG_DATA) -> (apm
         Flavour::Px4 => ((c.param2 as u32) << 16) | ((c.param3 as u32) << 24),
         Flavour::ArduPilot => c.param2 as u32,
     };
-    // PX4 refuses offboard without a setpoint stream (offboardCheck.cpp, COM_OF_LOSS_T).
-    let stream_live = s.last_setpoint.is_some_and(|t| t.elapsed() < Duration::from_millis(500));
-    if cfg.flavour == Flavour::Px4 && is_offboard(cfg, mode) && !stream_live {
+    if cfg.flavour == Flavour::Px4 && is_offboard(cfg, mode) && !stream_live(s) {
         return (apm::MavResult::MAV_RESULT_DENIED, None);
     }
     (apm::MavResult::MAV_RESULT_ACCEPTED, Some(mode))
@@ -486,33 +505,65 @@ pub fn config_for(fake: &FakeAutopilot, engage: EngageMode) -> RunConfig {
     c
 }
 
-/// A JSON detection of a car 5.5 m straight ahead of a level, forward camera (the paper's
-/// geometry), captured now.
-pub fn car_ahead_datagram() -> Vec<u8> {
+/// The box of a car 5.5 m straight ahead of a level, forward camera (the paper's
+/// geometry), moved `dx_px` to the right: `[x0, y0, x1, y1]`.
+pub fn car_box(dx_px: f64) -> [f64; 4] {
+    [161.0 + dx_px, 188.5, 480.0 + dx_px, 292.5]
+}
+
+/// A JSON detection of `car_box(dx_px)`, captured now.
+pub fn car_datagram(dx_px: f64) -> Vec<u8> {
     let t = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap().as_secs_f64();
+    let [x0, y0, x1, y1] = car_box(dx_px);
     format!(
-        r#"{{"t": {t:.6}, "w": 640, "h": 480, "detections": [{{"x0": 161.0, "y0": 188.5, "x1": 480.0, "y1": 292.5, "score": 0.9, "class": "car", "id": 1}}]}}"#
+        r#"{{"t": {t:.6}, "w": 640, "h": 480, "detections": [{{"x0": {x0}, "y0": {y0}, "x1": {x1}, "y1": {y1}, "score": 0.9, "class": "car", "id": 1}}]}}"#
     )
     .into_bytes()
 }
 
-/// Sends `car_ahead_datagram` at `hz` to `to` until dropped.
+/// The car straight ahead (`car_datagram(0.0)`).
+pub fn car_ahead_datagram() -> Vec<u8> {
+    car_datagram(0.0)
+}
+
+/// Sends `car_datagram(dx_px)` at `hz` to `to` until dropped.
 pub struct DetectionSender {
     task: tokio::task::JoinHandle<()>,
 }
 
 impl DetectionSender {
     pub async fn start(to: SocketAddr, hz: f64) -> Self {
+        Self::start_offset(to, hz, 0.0).await
+    }
+
+    pub async fn start_offset(to: SocketAddr, hz: f64, dx_px: f64) -> Self {
         let socket = UdpSocket::bind("127.0.0.1:0").await.unwrap();
         let task = tokio::spawn(async move {
             let mut tick = tokio::time::interval(Duration::from_secs_f64(1.0 / hz));
             loop {
                 tick.tick().await;
-                let _ = socket.send_to(&car_ahead_datagram(), to).await;
+                let _ = socket.send_to(&car_datagram(dx_px), to).await;
             }
         });
         Self { task }
     }
+}
+
+/// Velocity setpoints after `at`, as `(vx, vy, vz, yaw_rate)`.
+pub fn velocity_setpoints_after(s: &State, at: Instant) -> Vec<[f32; 4]> {
+    s.received
+        .iter()
+        .filter(|r| r.at > at)
+        .filter_map(|r| match &r.msg {
+            MavMessage::SET_POSITION_TARGET_LOCAL_NED(p) => Some([p.vx, p.vy, p.vz, p.yaw_rate]),
+            _ => None,
+        })
+        .collect()
+}
+
+/// A statustext containing `what` has been received.
+pub fn said(s: &State, what: &str) -> bool {
+    statustexts(s).iter().any(|t| t.contains(what))
 }
 
 impl Drop for DetectionSender {
