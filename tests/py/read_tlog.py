@@ -3,12 +3,14 @@
 
 usage: read_tlog.py PATH
 
-Output: {"total": N, "bad_data": B, "types": {TYPE: n}, "named": {"DEBUG_VECT:DET_TIME": n, ...},
-         "first_time_s": t0, "last_time_s": t1, "mavlogdump": {"available": bool, "messages": n}}
+Output: {"total": N, "bad_data": B, "types": {TYPE: n}, "sources": {"TYPE@SYS:COMP": n},
+         "named": {"DEBUG_VECT:DET_TIME": n, ...}, "first_time_s": t0, "last_time_s": t1,
+         "mavlogdump": {"available": bool, "messages": n}}
 
-`types` counts every decoded message by type; `named` counts DEBUG_VECT / NAMED_VALUE_FLOAT /
-NAMED_VALUE_INT by their `name`. If pymavlink's `mavlogdump.py` sits next to this interpreter
-(a venv's bin/), it is run too and its message lines counted. Exits 2 if pymavlink is missing.
+`types` counts every decoded message by type, `sources` by type and sender (system and
+component id); `named` counts DEBUG_VECT / NAMED_VALUE_FLOAT / NAMED_VALUE_INT by their
+`name`. If pymavlink's `mavlogdump.py` sits next to this interpreter (a venv's bin/), it is
+run too and its message lines counted. Exits 2 if pymavlink is missing.
 """
 import json
 import os
@@ -30,7 +32,7 @@ NAMED = ("DEBUG_VECT", "NAMED_VALUE_FLOAT", "NAMED_VALUE_INT")
 
 def read(path):
     log = mavutil.mavlink_connection(path, dialect="ardupilotmega")
-    types, named = Counter(), Counter()
+    types, sources, named = Counter(), Counter(), Counter()
     bad, first, last = 0, None, None
     while True:
         msg = log.recv_msg()
@@ -41,6 +43,7 @@ def read(path):
             bad += 1
             continue
         types[kind] += 1
+        sources["%s@%d:%d" % (kind, msg.get_srcSystem(), msg.get_srcComponent())] += 1
         if kind in NAMED:
             name = msg.name if isinstance(msg.name, str) else msg.name.decode("ascii", "replace")
             named["%s:%s" % (kind, name.rstrip("\x00"))] += 1
@@ -48,7 +51,8 @@ def read(path):
         if t is not None:
             first = t if first is None else first
             last = t
-    return {"total": sum(types.values()), "bad_data": bad, "types": dict(types), "named": dict(named),
+    return {"total": sum(types.values()), "bad_data": bad, "types": dict(types), "sources": dict(sources),
+            "named": dict(named),
             "first_time_s": first, "last_time_s": last}
 
 
