@@ -1,47 +1,124 @@
-//! The `boxtrack` binary: `check-config` on the shipped configurations and on bad ones, and
-//! `run --dry-run` stopped by SIGTERM leaving a complete tlog.
+//! The `boxtrack` binary: `check-config` on the shipped configurations and on broken ones,
+//! and `run --dry-run` stopped by SIGTERM leaving a complete tlog.
 
 mod run_fake;
 
-use std::process::Command;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
 use std::time::Duration;
 
+use boxtrack::runtime::RunConfig;
 use boxtrack::tlog::TlogReader;
 use run_fake::*;
 
 const BIN: &str = env!("CARGO_BIN_EXE_boxtrack");
 
+fn scratch() -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("boxtrack-bin-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+fn check_config(file: &Path) -> Output {
+    Command::new(BIN).arg("check-config").arg(file).output().unwrap()
+}
+
 #[test]
-fn shipped_configurations_are_valid_and_print_back() {
+fn shipped_configurations_are_valid_and_print_back_identically() {
     for f in ["configs/px4.toml", "configs/ardupilot.toml", "configs/sitl.toml"] {
-        let out = Command::new(BIN).args(["check-config", f]).output().unwrap();
+        let out = check_config(Path::new(f));
         assert!(out.status.success(), "{f}: {}", String::from_utf8_lossy(&out.stderr));
         let printed = String::from_utf8(out.stdout).unwrap();
-        boxtrack::runtime::RunConfig::from_toml(&printed, "printed").unwrap_or_else(|e| panic!("{f}: {e}"));
+        let again = RunConfig::from_toml(&printed, "printed").unwrap_or_else(|e| panic!("{f}: {e}"));
+        let file = RunConfig::from_toml(&std::fs::read_to_string(f).unwrap(), f).unwrap();
+        assert_eq!(again, file, "{f}: the printed configuration means the same");
+        // Effective: every section is there, defaults filled in.
+        for section in ["[link]", "[autopilot]", "[camera.intrinsics]", "[camera.mount]", "[estimator]", "[controller]",
+            "[envelope]", "[body_rate]", "[runtime]", "[detection]", "[tlog]", "[security]"] {
+            assert!(printed.contains(section), "{f}: no {section} in\n{printed}");
+        }
         assert!(printed.contains("control_rate_hz = 50.0"), "{printed}");
     }
 }
 
 #[test]
-fn a_bad_configuration_names_the_key_and_stops_start_up() {
-    let dir = std::env::temp_dir().join(format!("boxtrack-bin-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    let bad = dir.join("bad.toml");
-    std::fs::write(&bad, "[runtime]\ncontrol_rate_hz = -5\n").unwrap();
-    for args in [vec!["check-config", bad.to_str().unwrap()], vec!["run", "--config", bad.to_str().unwrap()]] {
-        let out = Command::new(BIN).args(&args).output().unwrap();
-        assert_eq!(out.status.code(), Some(2));
+fn broken_configurations_name_the_key_and_the_reason() {
+    let dir = scratch();
+    let bad_key = dir.join("bad.key");
+    std::fs::write(&bad_key, "not a key").unwrap();
+    let cases: Vec<(String, &str, &str)> = vec![
+        ("[runtme]\n".into(), "runtme", "unknown field"),
+        ("[runtime]\ncontrol_rat_hz = 50\n".into(), "runtime.control_rat_hz", "unknown field"),
+        ("[runtime]\ncontrol_rate_hz = \"fast\"\n".into(), "runtime.control_rate_hz", "invalid type"),
+        ("[runtime]\ncontrol_rate_hz = -5\n".into(), "runtime.control_rate_hz", "must be in"),
+        ("[runtime]\nlost_action = \"explode\"\n".into(), "runtime.lost_action", "unknown variant"),
+        ("[runtime]\ncoast_s = 0.1\n".into(), "runtime.coast_s", "track_timeout_s"),
+        ("[link]\nurl = \"udp:1.2.3.4:5\"\n".into(), "link.url", "unknown scheme"),
+        ("[link]\nurl = \"serial:/dev/ttyS0\"\n".into(), "link.url", "PORT:BAUD"),
+        ("[autopilot]\nsystem_id = 300\n".into(), "autopilot.system_id", "invalid value"),
+        ("[autopilot]\ncomponent_id = 0\n".into(), "autopilot.component_id", "broadcast"),
+        ("[detection]\nbind = \"localhost\"\n".into(), "detection.bind", "IP:PORT"),
+        ("[detection]\nsource = \"radar\"\n".into(), "detection.source", "unknown variant"),
+        ("[security]\nrequire_signed = true\n".into(), "security.require_signed", "signing_key_file"),
+        (format!("[security]\nsigning_key_file = {:?}\n", dir.join("missing.key")), "security.signing_key_file", "missing.key"),
+        (format!("[security]\nsigning_key_file = {bad_key:?}\n"), "security.signing_key_file", "64 hex"),
+        ("[envelope]\nmax_accel_mps2 = -3\n".into(), "envelope.max_accel_mps2", "must be"),
+        ("[estimator]\nframe = \"sideways\"\n".into(), "estimator.frame", "unknown variant"),
+        ("[camera.mount]\npitch_up_deg = 120\n".into(), "camera.mount.pitch_up_deg", "must be in"),
+        ("[tlog]\npath = \"\"\n".into(), "tlog.path", "empty"),
+        ("[runtime\n".into(), "runtime", "line 1"),
+    ];
+    for (i, (text, key, reason)) in cases.iter().enumerate() {
+        let file = dir.join(format!("broken-{i}.toml"));
+        std::fs::write(&file, text).unwrap();
+        let out = check_config(&file);
         let err = String::from_utf8_lossy(&out.stderr);
-        assert!(err.contains("runtime.control_rate_hz"), "{err}");
+        assert_eq!(out.status.code(), Some(2), "{text:?}: {err}");
+        assert!(out.stdout.is_empty(), "{text:?}: nothing printed on stdout");
+        assert!(err.contains(&format!("`{key}`")), "{text:?}: key {key} not named in {err}");
+        assert!(err.contains(reason), "{text:?}: reason {reason:?} not in {err}");
+        assert!(err.contains(file.to_str().unwrap()), "{text:?}: file not named in {err}");
     }
+    let out = check_config(&dir.join("nowhere.toml"));
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("cannot read"));
+}
+
+#[test]
+fn a_bad_configuration_stops_run_before_anything_is_opened() {
+    let dir = scratch();
+    let bad = dir.join("bad-run.toml");
+    std::fs::write(&bad, "[runtime]\ncontrol_rate_hz = -5\n").unwrap();
+    let out = Command::new(BIN).args(["run", "--config", bad.to_str().unwrap()]).output().unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("runtime.control_rate_hz"));
+    // A bad command line is named as such.
+    let out = Command::new(BIN).args(["run", "--config", "configs/sitl.toml", "--detections", "tcp:1.2.3.4:5"]).output().unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--detections"));
+}
+
+#[tokio::test]
+async fn an_existing_tlog_stops_run_naming_it() {
+    let fake = FakeAutopilot::start(FakeConfig::px4()).await;
+    let tlog = scratch().join("kept.tlog");
+    std::fs::write(&tlog, b"an earlier flight").unwrap();
+    let out = Command::new(BIN)
+        .args(["run", "--config", "configs/sitl.toml", "--link", &fake.url(), "--detections", "udp:127.0.0.1:0"])
+        .args(["--tlog", tlog.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains(tlog.to_str().unwrap()) && err.contains("already exists"), "{err}");
+    assert_eq!(std::fs::read(&tlog).unwrap(), b"an earlier flight");
 }
 
 #[tokio::test]
 async fn sigterm_stops_a_dry_run_with_a_complete_tlog() {
     let fake = FakeAutopilot::start(FakeConfig::px4()).await;
-    let dir = std::env::temp_dir().join(format!("boxtrack-bin-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    let tlog = dir.join("term.tlog");
+    let tlog = scratch().join("term.tlog");
+    let _ = std::fs::remove_file(&tlog);
     let mut child = Command::new(BIN)
         .args(["run", "--config", "configs/sitl.toml", "--dry-run", "--link", &fake.url()])
         .args(["--detections", "udp:127.0.0.1:0", "--tlog", tlog.to_str().unwrap()])

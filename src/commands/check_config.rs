@@ -1,10 +1,13 @@
 //! `boxtrack check-config FILE`: validates a `run` configuration and prints the effective
-//! configuration (defaults filled in) as TOML. Must never: open the link or any socket.
+//! configuration (defaults filled in) as TOML on stdout. A bad file exits 2 with the key and
+//! the reason on stderr. Also reads the signing key file (if configured), since `run` would
+//! fail on it. Must never: open the link or any socket, or print the signing key.
 
 use std::path::PathBuf;
 
 use anyhow::Context;
 
+use crate::config::ConfigError;
 use crate::runtime::config::RunConfig;
 
 /// Arguments of `boxtrack check-config`.
@@ -16,6 +19,13 @@ pub struct Args {
 
 pub fn main(args: Args) -> anyhow::Result<()> {
     let cfg = load(&args.file)?;
+    cfg.security.load_key().map_err(|e| {
+        let e = ConfigError::new("security.signing_key_file", e.to_string());
+        anyhow::anyhow!("bad configuration {}: {e}", args.file.display())
+    })?;
+    if let Some(p) = cfg.tlog.path.as_ref().filter(|p| p.exists()) {
+        eprintln!("note: [tlog] path {} exists; `run` will refuse to overwrite it", p.display());
+    }
     print!("{}", cfg.to_toml());
     Ok(())
 }
