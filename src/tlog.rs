@@ -8,19 +8,24 @@
 //! overwrite an existing file.
 //!
 //! # Durability guarantee
-//! Records are assembled whole in a memory buffer and the buffer is handed to the kernel
-//! with `write_all` when it passes 48 KiB, when a record is written and the last flush is
-//! at least `flush_interval` (1 s) old, on `tick()` (the runtime calls it from its 1 Hz
-//! timer, so a quiet log is flushed too), on `flush()`, and on `finish()` (flush + fsync;
-//! call it after SIGINT/SIGTERM). After SIGKILL, everything handed to the kernel survives
-//! (the page cache belongs to the kernel), i.e. every record older than about one second;
-//! each of them is whole. Only a power loss or a short write (disk full) can leave a torn
-//! last record, and the reader stops cleanly before it (`TlogReader::truncated_tail`).
+//! Records are assembled whole in a memory buffer. The buffer is handed to the writer's own
+//! thread, which `write_all`s it to the file at once, when it passes 48 KiB, when a record is
+//! written and the last hand-over is at least `flush_interval` (1 s) old, on `tick()` (the
+//! runtime calls it from its 1 Hz timer, so a quiet log is flushed too), on `flush()` (which
+//! also waits until the thread has written everything), and on `finish()` (flush + fsync;
+//! call it after SIGINT/SIGTERM). So the caller never waits for the disk: a write that
+//! blocks (dirty-page throttling, a slow SD card) stalls the thread, not the control loop.
+//! After SIGKILL, everything the thread has written survives (the page cache belongs to the
+//! kernel), i.e. every record older than about one second; each of them is whole. Only a
+//! power loss or a short write (disk full) can leave a torn last record, and the reader stops
+//! cleanly before it (`TlogReader::truncated_tail`). A write error is reported by the next
+//! call after it (and by `flush` / `finish`); what the thread could not write is dropped.
 //!
 //! # Public API
-//! - `TlogWriter::create(path)`, `write_frame(t_unix_us, &[u8])` (must be one whole frame),
-//!   `write_record(t_unix_us, system_id, &MavMessage)` (our own records: component 191, the
-//!   writer's own sequence), `tick()`, `flush()`, `finish() -> TlogStats`, `stats()`
+//! - `TlogWriter::create(path)` (starts its writer thread), `write_frame(t_unix_us, &[u8])`
+//!   (must be one whole frame), `write_record(t_unix_us, system_id, &MavMessage)` (our own
+//!   records: component 191, the writer's own sequence), `tick()`, `flush()`,
+//!   `finish() -> TlogStats`, `stats()`
 //! - `TlogReader::open(path)` / `TlogReader::new(impl Read)`: iterator of
 //!   `Result<TlogRecord, TlogError>`; `truncated_tail()` after the end
 //! - `TlogRecord { t_unix_us, frame: Vec<u8> }`, `TlogRecord::decode() -> (MavHeader, MavMessage)`
@@ -29,6 +34,9 @@
 use std::fs::{File, OpenOptions};
 use std::io::{self, BufReader, Read, Write};
 use std::path::{Path, PathBuf};
+use std::sync::mpsc;
+use std::sync::{Arc, Mutex};
+use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use mavlink::dialects::ardupilotmega::MavMessage;
@@ -67,31 +75,77 @@ pub struct TlogStats {
 
 pub struct TlogWriter {
     path: PathBuf,
-    file: File,
     buf: Vec<u8>,
     last_flush: Instant,
     flush_interval: Duration,
     seq: u8,
     stats: TlogStats,
+    io: Option<WriterThread>,
+}
+
+/// What the writer thread is asked to do.
+enum Job {
+    /// Append these bytes (whole records); the buffer comes back for reuse.
+    Write(Vec<u8>),
+    /// Answer once everything before has been written.
+    Barrier(mpsc::Sender<()>),
+}
+
+/// The thread that owns the file.
+struct WriterThread {
+    jobs: mpsc::Sender<Job>,
+    spare: mpsc::Receiver<Vec<u8>>,
+    /// The first write error, kept until reported.
+    error: Arc<Mutex<Option<io::Error>>>,
+    join: JoinHandle<File>,
+}
+
+impl WriterThread {
+    fn spawn(mut file: File, path: &Path) -> io::Result<WriterThread> {
+        let (jobs, rx) = mpsc::channel::<Job>();
+        let (spare_tx, spare) = mpsc::channel();
+        let error = Arc::new(Mutex::new(None));
+        let seen = error.clone();
+        let join = std::thread::Builder::new().name(format!("tlog {}", path.display())).spawn(move || {
+            for job in rx {
+                match job {
+                    Job::Write(mut chunk) => {
+                        if let Err(e) = file.write_all(&chunk) {
+                            seen.lock().unwrap_or_else(|p| p.into_inner()).get_or_insert(e);
+                        }
+                        chunk.clear();
+                        let _ = spare_tx.send(chunk);
+                    }
+                    Job::Barrier(done) => {
+                        let _ = done.send(());
+                    }
+                }
+            }
+            file
+        })?;
+        Ok(WriterThread { jobs, spare, error, join })
+    }
+
+    fn take_error(&self) -> Option<io::Error> {
+        self.error.lock().unwrap_or_else(|p| p.into_inner()).take()
+    }
 }
 
 impl TlogWriter {
     /// Creates `path` (never overwrites: an existing file is an error).
     pub fn create(path: impl AsRef<Path>) -> Result<TlogWriter, TlogError> {
         let path = path.as_ref().to_path_buf();
-        let file = OpenOptions::new()
-            .write(true)
-            .create_new(true)
-            .open(&path)
-            .map_err(|source| TlogError::Io { path: path.clone(), source })?;
+        let io_err = |source| TlogError::Io { path: path.clone(), source };
+        let file = OpenOptions::new().write(true).create_new(true).open(&path).map_err(io_err)?;
+        let io = WriterThread::spawn(file, &path).map_err(io_err)?;
         Ok(TlogWriter {
-            path,
-            file,
             buf: Vec::with_capacity(FLUSH_AT_BYTES + TIMESTAMP_LEN + MAX_FRAME_LEN),
+            path,
             last_flush: Instant::now(),
             flush_interval: Duration::from_secs(1),
             seq: 0,
             stats: TlogStats::default(),
+            io: Some(io),
         })
     }
 
@@ -119,7 +173,7 @@ impl TlogWriter {
         self.stats.records += 1;
         self.stats.bytes += (TIMESTAMP_LEN + frame.len()) as u64;
         if self.buf.len() >= FLUSH_AT_BYTES || self.last_flush.elapsed() >= self.flush_interval {
-            self.flush()?;
+            self.hand_over()?;
         }
         Ok(())
     }
@@ -137,34 +191,74 @@ impl TlogWriter {
     /// Flushes if the last flush is `flush_interval` old (call at least once a second).
     pub fn tick(&mut self) -> Result<(), TlogError> {
         if self.last_flush.elapsed() >= self.flush_interval {
-            self.flush()?;
+            self.hand_over()?;
         }
         Ok(())
     }
 
-    /// Hands everything buffered to the kernel.
-    pub fn flush(&mut self) -> Result<(), TlogError> {
-        if !self.buf.is_empty() {
-            self.file.write_all(&self.buf).map_err(|e| self.io_err(e))?;
-            self.buf.clear();
-            self.stats.flushes += 1;
-        }
+    /// Gives the buffer to the writer thread (without waiting for the disk) and reports a
+    /// write error the thread met since the last call.
+    fn hand_over(&mut self) -> Result<(), TlogError> {
         self.last_flush = Instant::now();
+        let Some(io) = &self.io else { return Ok(()) };
+        if let Some(e) = io.take_error() {
+            return Err(self.io_err(e));
+        }
+        if self.buf.is_empty() {
+            return Ok(());
+        }
+        let next = io.spare.try_recv().unwrap_or_else(|_| Vec::with_capacity(self.buf.capacity()));
+        let chunk = std::mem::replace(&mut self.buf, next);
+        if io.jobs.send(Job::Write(chunk)).is_err() {
+            return Err(self.io_err(io::Error::other("the tlog writer thread has stopped")));
+        }
+        self.stats.flushes += 1;
         Ok(())
+    }
+
+    /// Hands everything buffered to the kernel, and waits until it is written.
+    pub fn flush(&mut self) -> Result<(), TlogError> {
+        self.hand_over()?;
+        let Some(io) = &self.io else { return Ok(()) };
+        let (done, wait) = mpsc::channel();
+        if io.jobs.send(Job::Barrier(done)).is_err() || wait.recv().is_err() {
+            return Err(self.io_err(io::Error::other("the tlog writer thread has stopped")));
+        }
+        match io.take_error() {
+            Some(e) => Err(self.io_err(e)),
+            None => Ok(()),
+        }
     }
 
     /// Flushes and syncs to disk; the end of a clean shutdown.
     pub fn finish(mut self) -> Result<TlogStats, TlogError> {
         self.flush()?;
-        self.file.sync_all().map_err(|e| self.io_err(e))?;
+        let file = self.stop_thread()?;
+        file.sync_all().map_err(|e| self.io_err(e))?;
         Ok(self.stats)
+    }
+
+    /// Ends the writer thread after it has written what it was given; returns the file.
+    fn stop_thread(&mut self) -> Result<File, TlogError> {
+        let io = self.io.take().ok_or_else(|| self.io_err(io::Error::other("already finished")))?;
+        let WriterThread { jobs, join, error, .. } = io;
+        drop(jobs);
+        let file = join.join().map_err(|_| self.io_err(io::Error::other("the tlog writer thread panicked")))?;
+        let failed = error.lock().unwrap_or_else(|p| p.into_inner()).take();
+        match failed {
+            Some(e) => Err(self.io_err(e)),
+            None => Ok(file),
+        }
     }
 }
 
 impl Drop for TlogWriter {
     fn drop(&mut self) {
         // Best effort on unwinding or an early return; `finish` is the checked path.
-        let _ = self.flush();
+        if self.io.is_some() {
+            let _ = self.hand_over();
+            let _ = self.stop_thread();
+        }
     }
 }
 
