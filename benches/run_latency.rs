@@ -26,6 +26,20 @@ fn proc_rss_kb(pid: u32) -> u64 {
     line.split_whitespace().nth(1).unwrap().parse().unwrap()
 }
 
+/// (voluntary, involuntary) context switches of the process so far: involuntary ones are
+/// the scheduler taking the CPU away (other load), the usual cause of latency outliers here.
+fn proc_ctxt_switches(pid: u32) -> (u64, u64) {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap();
+    let field = |name: &str| -> u64 {
+        status.lines().find(|l| l.starts_with(name)).and_then(|l| l.split_whitespace().nth(1)).and_then(|v| v.parse().ok()).unwrap_or(0)
+    };
+    (field("voluntary_ctxt_switches:"), field("nonvoluntary_ctxt_switches:"))
+}
+
+fn loadavg() -> String {
+    std::fs::read_to_string("/proc/loadavg").unwrap_or_default().split_whitespace().take(3).collect::<Vec<_>>().join(" ")
+}
+
 fn quantile(v: &mut [f64], q: f64) -> f64 {
     v.sort_by(|a, b| a.total_cmp(b));
     v[((v.len() - 1) as f64 * q).round() as usize]
@@ -63,15 +77,20 @@ async fn main() {
         tick.tick().await;
         socket.send_to(&car_ahead_datagram(), to).await.unwrap();
     }
-    let (cpu0, t0) = (proc_cpu_ticks(pid), Instant::now());
+    let (cpu0, t0, cs0) = (proc_cpu_ticks(pid), Instant::now(), proc_ctxt_switches(pid));
     let mut rss_max = 0;
     while t0.elapsed().as_secs_f64() < window_s {
         tick.tick().await;
+        // Sample RSS once a second, before the box goes out: reading /proc between the send
+        // and the reply would delay this process's own receipt of the setpoint.
+        if sent.len() % 50 == 0 {
+            rss_max = rss_max.max(proc_rss_kb(pid));
+        }
+        let datagram = car_ahead_datagram();
         sent.push(Instant::now());
-        socket.send_to(&car_ahead_datagram(), to).await.unwrap();
-        rss_max = rss_max.max(proc_rss_kb(pid));
+        socket.send_to(&datagram, to).await.unwrap();
     }
-    let (cpu1, elapsed) = (proc_cpu_ticks(pid), t0.elapsed().as_secs_f64());
+    let (cpu1, elapsed, cs1) = (proc_cpu_ticks(pid), t0.elapsed().as_secs_f64(), proc_ctxt_switches(pid));
     // Let the last setpoints arrive, then match each box with the first setpoint after it.
     tokio::time::sleep(Duration::from_millis(100)).await;
     let setpoints: Vec<Instant> = fake.with(|s| s.received.iter().filter(|r| is_setpoint(&r.msg)).map(|r| r.at).collect());
@@ -87,6 +106,12 @@ async fn main() {
     println!("boxtrack run, loopback, {:.0} s tracking at 50 boxes/s ({} boxes):", elapsed, lat_us.len());
     println!("  detection sent -> setpoint received: p50 {:.0} us, p99 {:.0} us, max {:.0} us", quantile(&mut lat_us, 0.5), quantile(&mut lat_us, 0.99), quantile(&mut lat_us, 1.0));
     println!("  setpoint rate {rate:.1} Hz; CPU {cpu:.2} % of one core; RSS max {:.1} MB", rss_max as f64 / 1024.0);
+    println!(
+        "  context switches in the window: {} voluntary, {} involuntary; load average {}",
+        cs1.0 - cs0.0,
+        cs1.1 - cs0.1,
+        loadavg()
+    );
 }
 
 extern "C" {

@@ -132,7 +132,7 @@ async fn sigterm_stops_a_dry_run_with_a_complete_tlog() {
     let status = tokio::time::timeout(Duration::from_secs(10), wait).await.unwrap().unwrap().unwrap();
     assert!(status.success(), "{status:?}");
     let mut reader = TlogReader::open(&tlog).unwrap();
-    let n = reader.by_ref().map(|r| r.unwrap()).count();
+    let n = reader.by_ref().collect::<Result<Vec<_>, _>>().unwrap().len();
     assert!(!reader.truncated_tail());
     assert!(n > 100, "{n} records");
     fake.with(|s| assert!(s.received.iter().all(|r| is_heartbeat(&r.msg))));

@@ -37,13 +37,18 @@ pub fn main(args: Args) -> anyhow::Result<()> {
     let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().context("tokio runtime")?;
     let summary = rt.block_on(crate::runtime::run(cfg, shutdown_signal()))?;
     eprintln!(
-        "boxtrack run: {} setpoints sent ({} dry run), {} mode requests, {} frames in, detection→setpoint p50 {:?} µs, p99 {:?} µs",
+        "boxtrack run: {} setpoints sent ({} dry run, {} proof of life), {} mode requests, {} frames in, \
+         detection→setpoint p50 {:?} µs, p99 {:?} µs, max {:?} µs (n = {}); tlog {:?}",
         summary.setpoints_sent,
         summary.setpoints_dry_run,
+        summary.proof_of_life_sent,
         summary.mode_requests_sent,
         summary.frames_in,
         summary.latency_quantile_us(0.5),
         summary.latency_quantile_us(0.99),
+        summary.latency.max_us(),
+        summary.latency.count(),
+        summary.tlog_path,
     );
     Ok(())
 }

@@ -9,11 +9,13 @@
 //! Modules (each header lists its public API):
 //! - `frame`: `RawFrame`, `FrameParser` (v1/v2 frames, CRC, bad-input counters)
 //! - `messages`: builders for HEARTBEAT, setpoints, COMMAND_LONG, STATUSTEXT
-//! - `flavour`: `Autopilot { Px4, ArduPilot }`, custom modes, mode commands
+//! - `flavour`: `Autopilot { Px4, ArduPilot }`, custom modes, mode commands, the
+//!   `[autopilot]` section (`AutopilotConfig`)
 //! - `vehicle`: `VehicleTracker` (heartbeat, pose history, `state_at(t)`), stream requests
 //! - `inbound`: `InboundFilter` (signing policy, autopilot system id, decoding)
-//! - `signing`: loading the MAVLink 2 signing key
-//! - `connection`: `LinkConfig`, `open(...) -> (LinkRx, LinkTx)` over udpin/udpout/tcpout/serial
+//! - `signing`: the `[security]` section (`SecurityConfig`), loading the signing key
+//! - `connection`: the `[link]` section (`LinkConfig`), `open(&link, &autopilot, &security)
+//!   -> (LinkRx, LinkTx)` over udpin/udpout/tcpout/serial
 //!
 //! The dialect is `mavlink::dialects::ardupilotmega` (a superset of common); re-exported as
 //! `link::dialect`.
