@@ -83,7 +83,7 @@ async fn main() {
         tick.tick().await;
         // Sample RSS once a second, before the box goes out: reading /proc between the send
         // and the reply would delay this process's own receipt of the setpoint.
-        if sent.len() % 50 == 0 {
+        if sent.len().is_multiple_of(50) {
             rss_max = rss_max.max(proc_rss_kb(pid));
         }
         let datagram = car_ahead_datagram();
