@@ -25,7 +25,7 @@ use crate::link::connection::LinkConfig;
 use crate::link::flavour::AutopilotConfig;
 use crate::link::signing::SecurityConfig;
 
-use super::supervisor::{EngageMode, LostAction, SupervisorConfig};
+use super::supervisor::{EngageMode, LostAction};
 
 /// The whole file. Every section is optional; what is missing takes its defaults.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
@@ -157,7 +157,7 @@ pub enum CommandMode {
     BodyRate,
 }
 
-/// `[runtime]`: the loop's timing and the supervisor's policy.
+/// `[runtime]`: the loop's timing and the supervisor's policy (`Supervisor::new` takes it).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct RuntimeConfig {
@@ -232,24 +232,6 @@ impl Validate for RuntimeConfig {
             ));
         }
         Ok(())
-    }
-}
-
-impl RuntimeConfig {
-    pub fn supervisor(&self) -> SupervisorConfig {
-        SupervisorConfig {
-            control_period_s: 1.0 / self.control_rate_hz,
-            track_timeout_s: self.track_timeout_s,
-            coast_s: self.coast_s,
-            lost_s: self.lost_s,
-            lost_action: self.lost_action,
-            link_timeout_s: self.link_timeout_s,
-            engage: self.engage,
-            engage_stream_s: self.engage_stream_s,
-            engage_requires_armed: self.engage_requires_armed,
-            mode_confirm_s: self.mode_confirm_s,
-            mode_attempts: self.mode_attempts,
-        }
     }
 }
 

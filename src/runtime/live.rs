@@ -307,7 +307,7 @@ impl Live {
         let tlog = tlog_path.as_ref().map(create_tlog).transpose()?;
         let forced = cfg.autopilot.forced();
         let mut live = Live {
-            sup: Supervisor::new(cfg.runtime.supervisor()),
+            sup: Supervisor::new(cfg.runtime),
             tracker: VehicleTracker::new(VehicleConfig::default()).with_autopilot_override(forced),
             t0: Instant::now(),
             rx,

@@ -32,6 +32,8 @@
 
 use serde::{Deserialize, Serialize};
 
+use super::config::RuntimeConfig;
+
 /// How boxtrack gets control of the vehicle.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -272,26 +274,12 @@ impl Actions {
     }
 }
 
-/// Timing and policy of the state machine (from `[runtime]`).
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct SupervisorConfig {
-    pub control_period_s: f64,
-    pub track_timeout_s: f64,
-    pub coast_s: f64,
-    pub lost_s: f64,
-    pub lost_action: LostAction,
-    pub link_timeout_s: f64,
-    pub engage: EngageMode,
-    pub engage_stream_s: f64,
-    pub engage_requires_armed: bool,
-    pub mode_confirm_s: f64,
-    pub mode_attempts: u32,
-}
-
 /// The state machine. Times are seconds on the driver's monotonic clock.
 #[derive(Debug, Clone)]
 pub struct Supervisor {
-    cfg: SupervisorConfig,
+    cfg: RuntimeConfig,
+    /// `1 / cfg.control_rate_hz`.
+    control_period_s: f64,
     phase: Phase,
     engagement: Engagement,
     mode: Option<VehicleMode>,
@@ -306,8 +294,10 @@ pub struct Supervisor {
 }
 
 impl Supervisor {
-    pub fn new(cfg: SupervisorConfig) -> Self {
+    /// Timing and policy from the `[runtime]` section (validated).
+    pub fn new(cfg: RuntimeConfig) -> Self {
         Self {
+            control_period_s: 1.0 / cfg.control_rate_hz,
             cfg,
             phase: Phase::WaitingForLink,
             engagement: Engagement::Standby,
@@ -456,7 +446,7 @@ impl Supervisor {
         self.lost_progress = LostProgress::Pending;
         // Act on the box now, unless a box already did within half a period (a detector
         // faster than the control rate is thinned to at most twice the control rate).
-        let recent = self.last_box_setpoint_s.is_some_and(|t| now_s - t < 0.5 * self.cfg.control_period_s);
+        let recent = self.last_box_setpoint_s.is_some_and(|t| now_s - t < 0.5 * self.control_period_s);
         if self.commanding() && !recent {
             self.last_box_setpoint_s = Some(now_s);
             self.send(now_s, Command::Track, out);
@@ -472,7 +462,7 @@ impl Supervisor {
         self.progress_lost_action(now_s, out);
         // While boxes drive the stream (one within the last 1.25 periods) the tick only keeps
         // house; it sends when they pause, and never right after another setpoint.
-        let period = self.cfg.control_period_s;
+        let period = self.control_period_s;
         let boxes_driving = self.last_box_setpoint_s.is_some_and(|t| now_s - t < 1.25 * period);
         let recent = self.last_setpoint_s.is_some_and(|t| now_s - t < 0.5 * period);
         if recent || boxes_driving {
@@ -609,9 +599,9 @@ mod tests {
     const DT: f64 = 0.02;
     const OTHER: VehicleMode = VehicleMode::Other(3);
 
-    fn cfg(engage: EngageMode, lost_action: LostAction) -> SupervisorConfig {
-        SupervisorConfig {
-            control_period_s: DT,
+    fn cfg(engage: EngageMode, lost_action: LostAction) -> RuntimeConfig {
+        RuntimeConfig {
+            control_rate_hz: 1.0 / DT,
             track_timeout_s: 0.2,
             coast_s: 1.0,
             lost_s: 2.0,
@@ -622,6 +612,7 @@ mod tests {
             engage_requires_armed: true,
             mode_confirm_s: 2.0,
             mode_attempts: 3,
+            ..RuntimeConfig::default()
         }
     }
 
@@ -633,7 +624,7 @@ mod tests {
     }
 
     impl Run {
-        fn new(c: SupervisorConfig) -> Self {
+        fn new(c: RuntimeConfig) -> Self {
             Self { sup: Supervisor::new(c), t: 0.0, log: Vec::new() }
         }
         fn ev(&mut self, e: Event) -> Actions {
