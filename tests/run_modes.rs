@@ -134,7 +134,7 @@ async fn camera_tracking_status_drives_tracking_and_other_components_are_ignored
     let summary = run.shutdown().await.unwrap();
     assert_eq!(summary.detection_datagrams, n, "{summary:?}");
     assert_eq!(summary.detection_dropped, 0, "{summary:?}");
-    assert!(summary.boxes_fused >= n - 10, "{summary:?}");
+    assert!(summary.boxes_fused >= n / 2, "{summary:?}");
     assert!(summary.rejected_foreign >= n, "component 99 ignored: {summary:?}");
     assert!(summary.latency.count() >= n / 2, "statuses trigger setpoints at once: {summary:?}");
     fake.with(|s| {

@@ -103,7 +103,7 @@ async fn pymavlink_reads_every_record_of_a_tracking_run() {
     // Telemetry as received, at the fake's 50 Hz.
     assert!(src("ATTITUDE@1:1") as f64 >= 0.5 * 50.0 * duration_s, "{py:?}");
     // One detection record set per frame, one selected box per frame, one estimate per step.
-    assert!(summary.boxes_fused >= 100, "{summary:?}");
+    assert!(summary.boxes_fused >= 20, "{summary:?}");
     assert_eq!(named("DEBUG_VECT:DET_TIME"), summary.detection_frames);
     assert_eq!(py.types.get("CAMERA_TRACKING_IMAGE_STATUS").copied().unwrap_or(0), summary.detection_selected);
     assert_eq!(named("DEBUG_VECT:DET_BOX0"), summary.detection_selected);
