@@ -203,7 +203,7 @@ pub struct DetectionConfig {
     /// (a detector on this machine only).
     pub bind: String,
     /// With `source = "camera"`: the camera's component id; 0 = any component of the
-    /// vehicle's system other than the autopilot. Default 0.
+    /// vehicle's system (the autopilot's included, for a camera it forwards). Default 0.
     pub camera_component: u8,
     /// Frames whose capture time is older than this are dropped (s). Default 0.5.
     pub max_age_s: f64,

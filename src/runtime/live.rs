@@ -414,16 +414,16 @@ impl Live {
         // Rejections are counted by the inbound filter (read in `finish`).
         let Ok(a) = v.outcome else { return Ok(()) };
         let t = v.t_unix_us as f64 * 1e-6;
-        if a.from_autopilot {
-            self.tracker.handle(t, &a.msg);
-            if let MavMessage::HEARTBEAT(h) = &a.msg {
-                self.on_autopilot_heartbeat(h.custom_mode).await?;
-            }
-            return Ok(());
-        }
         match &a.msg {
             MavMessage::CAMERA_TRACKING_IMAGE_STATUS(s) if self.is_our_camera(a.header.component_id) => {
                 self.on_camera_status(s, t).await
+            }
+            msg if a.from_autopilot => {
+                self.tracker.handle(t, msg);
+                match msg {
+                    MavMessage::HEARTBEAT(h) => self.on_autopilot_heartbeat(h.custom_mode).await,
+                    _ => Ok(()),
+                }
             }
             _ => {
                 self.summary.rejected_foreign += 1;
