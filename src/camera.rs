@@ -8,7 +8,7 @@ use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
 
 use crate::config::{ConfigError, Validate};
-use crate::geometry::ImageFeature;
+use crate::geometry::{CameraMount, ImageFeature};
 
 /// Pinhole intrinsics and image size. Defaults are the paper's: K = [[381.36, 0, 320.5],
 /// [0, 381.36, 240.5], [0, 0, 1]], 640 × 480.
@@ -127,6 +127,35 @@ impl BoxPx {
             || self.y0 <= margin_px
             || self.x1 >= width_px - margin_px
             || self.y1 >= height_px - margin_px
+    }
+}
+
+/// How the camera is fixed to the body, as configured (`[camera.mount]` in a run
+/// configuration, `[mount]` in a scenario): a forward camera tilted about the body's y axis,
+/// at a lever arm.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default)]
+#[serde(deny_unknown_fields, default)]
+pub struct MountConfig {
+    /// Tilt of the optical axis above the body's forward axis (deg); −90 looks straight
+    /// down. Default 0.
+    pub pitch_up_deg: f64,
+    /// Optical centre from the vehicle's reference point, body FRD (m). Default 0.
+    pub lever_b_m: [f64; 3],
+}
+
+impl Validate for MountConfig {
+    fn validate(&self, key: &str) -> Result<(), ConfigError> {
+        ConfigError::in_range(key, "pitch_up_deg", self.pitch_up_deg, -90.0, 90.0)?;
+        if !self.lever_b_m.iter().all(|v| v.is_finite() && v.abs() <= 10.0) {
+            return Err(ConfigError::new(ConfigError::key(key, "lever_b_m"), "must be 3 finite numbers within ±10 m"));
+        }
+        Ok(())
+    }
+}
+
+impl MountConfig {
+    pub fn mount(&self) -> CameraMount {
+        CameraMount::forward(self.pitch_up_deg.to_radians(), Vector3::from(self.lever_b_m))
     }
 }
 

@@ -11,7 +11,6 @@
 
 use std::path::PathBuf;
 
-use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
 
 use crate::camera::Intrinsics;
@@ -20,7 +19,6 @@ use crate::controller::body_rate::BodyRateConfig;
 use crate::controller::{ControllerConfig, EnvelopeConfig};
 use crate::detection::{DetectionConfig, DetectionSource};
 use crate::estimator::EstimatorConfig;
-use crate::geometry::CameraMount;
 use crate::link::connection::LinkConfig;
 use crate::link::flavour::AutopilotConfig;
 use crate::link::signing::SecurityConfig;
@@ -104,6 +102,8 @@ pub struct Overrides {
     pub dry_run: bool,
 }
 
+pub use crate::camera::MountConfig;
+
 /// `[camera]`: intrinsics and how the camera is fixed to the body.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default)]
 #[serde(deny_unknown_fields, default)]
@@ -116,33 +116,6 @@ impl Validate for CameraConfig {
     fn validate(&self, key: &str) -> Result<(), ConfigError> {
         self.intrinsics.validate(&ConfigError::key(key, "intrinsics"))?;
         self.mount.validate(&ConfigError::key(key, "mount"))
-    }
-}
-
-/// `[camera.mount]`: a forward camera tilted about the body's y axis, at a lever arm.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default)]
-#[serde(deny_unknown_fields, default)]
-pub struct MountConfig {
-    /// Tilt of the optical axis above the body's forward axis (deg); −90 looks straight
-    /// down. Default 0.
-    pub pitch_up_deg: f64,
-    /// Optical centre from the vehicle's reference point, body FRD (m). Default 0.
-    pub lever_b_m: [f64; 3],
-}
-
-impl Validate for MountConfig {
-    fn validate(&self, key: &str) -> Result<(), ConfigError> {
-        ConfigError::in_range(key, "pitch_up_deg", self.pitch_up_deg, -90.0, 90.0)?;
-        if !self.lever_b_m.iter().all(|v| v.is_finite() && v.abs() <= 10.0) {
-            return Err(ConfigError::new(ConfigError::key(key, "lever_b_m"), "must be 3 finite numbers within ±10 m"));
-        }
-        Ok(())
-    }
-}
-
-impl MountConfig {
-    pub fn mount(&self) -> CameraMount {
-        CameraMount::forward(self.pitch_up_deg.to_radians(), Vector3::from(self.lever_b_m))
     }
 }
 

@@ -8,14 +8,12 @@
 //! Every table rejects unknown keys, and every error names the full key
 //! (`detector.edge_noise_px`, `target.segments[2].duration_s`).
 
-use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
 
 use crate::camera::Intrinsics;
 use crate::config::{parse_toml, ConfigError, Validate};
 use crate::controller::{ControllerConfig, EnvelopeConfig};
 use crate::estimator::EstimatorConfig;
-use crate::geometry::CameraMount;
 use crate::sim::trajectory::{Segment, TargetState, Trajectory};
 use crate::sim::vehicle::VehicleConfig;
 use crate::sim::world::{BoxSize, DetectorConfig};
@@ -73,31 +71,7 @@ impl Validate for Rates {
     }
 }
 
-/// How the camera is fixed to the vehicle (`[mount]`): looking forward, tilted by
-/// `pitch_up_deg` (negative looks down), at `lever_b_m` in body axes.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
-#[serde(deny_unknown_fields, default)]
-pub struct MountConfig {
-    pub pitch_up_deg: f64,
-    pub lever_b_m: [f64; 3],
-}
-
-impl MountConfig {
-    pub fn mount(&self) -> CameraMount {
-        let l = self.lever_b_m;
-        CameraMount::forward(self.pitch_up_deg.to_radians(), Vector3::new(l[0], l[1], l[2]))
-    }
-}
-
-impl Validate for MountConfig {
-    fn validate(&self, key: &str) -> Result<(), ConfigError> {
-        ConfigError::in_range(key, "pitch_up_deg", self.pitch_up_deg, -90.0, 90.0)?;
-        for (i, v) in self.lever_b_m.iter().enumerate() {
-            ConfigError::finite(key, &format!("lever_b_m[{i}]"), *v)?;
-        }
-        Ok(())
-    }
-}
+pub use crate::camera::MountConfig;
 
 /// The target (`[target]` and `[[target.segments]]`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
