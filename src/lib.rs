@@ -18,6 +18,7 @@ pub mod detection;
 pub mod estimator;
 pub mod geometry;
 pub mod link;
+pub mod replay;
 pub mod runtime;
 pub mod sim;
 pub mod tlog;

@@ -24,6 +24,8 @@ enum Command {
     CheckConfig(commands::check_config::Args),
     /// Read the vehicle's pose over MAVLink and send simulated detections of a scenario's target.
     FakeDetector(commands::fake_detector::Args),
+    /// Re-run the estimator from a tlog and compare with the estimates it recorded.
+    Replay(commands::replay::Args),
 }
 
 fn main() -> std::process::ExitCode {
@@ -34,6 +36,7 @@ fn main() -> std::process::ExitCode {
         Command::Run(a) => commands::run::main(a),
         Command::CheckConfig(a) => commands::check_config::main(a),
         Command::FakeDetector(a) => commands::fake_detector::main(a),
+        Command::Replay(a) => commands::replay::main(a),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

@@ -4,5 +4,6 @@
 pub mod bench;
 pub mod check_config;
 pub mod fake_detector;
+pub mod replay;
 pub mod run;
 pub mod sim;

@@ -332,7 +332,8 @@ impl Live {
     // ---- inbound ------------------------------------------------------------------------
 
     async fn on_link_frame(&mut self, at: Instant, f: &RawFrame) -> Result<(), RunError> {
-        let t = self.clock.unix_s(at);
+        // Whole µs: the tracker sees exactly the time the tlog records (so a replay matches).
+        let t = (self.clock.unix_s(at) * 1e6).round() / 1e6;
         self.summary.frames_in += 1;
         self.record(t, f.bytes());
         if !self.signature_ok(f) {
@@ -498,6 +499,8 @@ impl Live {
                 Action::RequestMode(goal) => self.request_mode(goal).await?,
                 Action::Status(s) => self.status(s).await?,
                 Action::ResetEstimator => {
+                    let marker = self.encoder.reset((now * 1e6).round().max(0.0) as u64);
+                    self.record_only(&marker);
                     self.estimator.reset();
                     self.selector.reset();
                     self.shadow = None;

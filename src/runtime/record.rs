@@ -32,7 +32,7 @@ impl Recorder {
     pub fn frame(&mut self, t_unix_s: f64, frame: &[u8]) -> std::io::Result<()> {
         self.records += 1;
         let Some(out) = &mut self.out else { return Ok(()) };
-        let us = (t_unix_s * 1e6).max(0.0) as u64;
+        let us = (t_unix_s * 1e6).round().max(0.0) as u64;
         let mut rec = [0u8; 8 + 280];
         rec[..8].copy_from_slice(&us.to_be_bytes());
         let n = frame.len().min(280);

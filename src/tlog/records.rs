@@ -27,13 +27,17 @@
 //! - `NAMED_VALUE_INT "TGT_FUSE"`: fusion status code (`FusionCode`); `"TGT_VCONF"`: 1 if the
 //!   velocity is confident enough to act on.
 //!
+//! When the runtime drops the filter (target lost, link lost):
+//! - `DEBUG_VECT "TGT_RESET"`: `time_usec` = when (UNIX µs), `x, y, z` = 0. A replay resets its
+//!   estimator at this record (in file order), as the live loop did.
+//!
 //! `NAMED_VALUE_*.time_boot_ms` is ms since the recorder started (wraps after 49 days).
 //! Telemetry (ATTITUDE, LOCAL_POSITION_NED, HEARTBEAT…) is in the tlog as received, so with
 //! these records the estimator's inputs are all in the file.
 //!
 //! # Public API
 //! - `Recorder::new(start_unix_us)`, `detection(frame, selected, w_px, h_px) -> Vec<MavMessage>`,
-//!   `estimate(t_unix_us, &Estimate, nis, FusionCode) -> [MavMessage; 9]`
+//!   `estimate(t_unix_us, &Estimate, nis, FusionCode) -> [MavMessage; 9]`, `reset(t_unix_us)`
 //! - `RecordDecoder::push(&MavMessage) -> Option<DetectionRecord>` (for replay)
 //! - `FusionCode`, the `NAME_*` constants
 
@@ -58,6 +62,7 @@ pub const NAME_TGT_NIS: &str = "TGT_NIS";
 pub const NAME_TGT_RANGE: &str = "TGT_RANGE";
 pub const NAME_TGT_FUSE: &str = "TGT_FUSE";
 pub const NAME_TGT_VCONF: &str = "TGT_VCONF";
+pub const NAME_TGT_RESET: &str = "TGT_RESET";
 
 /// What the estimator did this step, as recorded in `TGT_FUSE`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -141,6 +146,11 @@ impl Recorder {
             out.push(debug_vect(NAME_DET_BOX1, t_us, b.x1, b.y1, c.id.map_or(-1.0, |i| i as f64)));
         }
         out
+    }
+
+    /// The record of the runtime dropping the filter at `t_unix_us`.
+    pub fn reset(&self, t_unix_us: u64) -> MavMessage {
+        debug_vect(NAME_TGT_RESET, t_unix_us, 0.0, 0.0, 0.0)
     }
 
     /// The records of one estimator step at `t_unix_us`.

@@ -1,0 +1,76 @@
+//! `boxtrack replay TLOG --config FILE [--json]`: re-runs the estimator from a flight's tlog
+//! and says whether it reproduces the recorded estimates. Must never: hold replay logic (that
+//! is `crate::replay`); this only loads, runs and prints.
+
+use std::path::PathBuf;
+
+use anyhow::Context;
+
+use crate::replay::{replay, ReplayReport};
+use crate::tlog::TlogReader;
+
+/// Arguments of `boxtrack replay`.
+#[derive(Debug, clap::Args)]
+pub struct Args {
+    /// The flight record written by `boxtrack run`.
+    pub tlog: PathBuf,
+    /// The configuration the flight ran with (its `[estimator]`, `[camera]`, `[autopilot]`).
+    #[arg(long)]
+    pub config: PathBuf,
+    /// Print one JSON object instead of text.
+    #[arg(long)]
+    pub json: bool,
+}
+
+pub fn main(args: Args) -> anyhow::Result<()> {
+    let cfg = super::check_config::load(&args.config)?;
+    let reader = TlogReader::open(&args.tlog).with_context(|| format!("cannot open {}", args.tlog.display()))?;
+    let report = replay(&cfg, reader).with_context(|| format!("replaying {}", args.tlog.display()))?;
+    if args.json {
+        println!("{}", json(&report));
+    } else {
+        print!("{}", text(&report));
+    }
+    Ok(())
+}
+
+fn json(r: &ReplayReport) -> serde_json::Value {
+    serde_json::json!({
+        "records": r.records,
+        "undecodable": r.undecodable,
+        "detections": r.detections,
+        "selected": r.selected,
+        "no_pose": r.no_pose,
+        "resets": r.resets,
+        "recorded_steps": r.recorded_steps,
+        "replayed_steps": r.replayed_steps,
+        "matched_steps": r.matched.len(),
+        "only_recorded": r.only_recorded.len(),
+        "only_replayed": r.only_replayed.len(),
+        // Infinity (NaN on one side only) is not JSON: null then.
+        "max_abs_diff": r.max_abs_diff().is_finite().then(|| r.max_abs_diff()),
+        "identical": r.identical(),
+    })
+}
+
+fn text(r: &ReplayReport) -> String {
+    format!(
+        "records {} ({} undecodable), detections {} ({} with a box, {} without a pose), resets {}\n\
+         steps: recorded {}, replayed {}, matched {}, only recorded {}, only replayed {}\n\
+         max abs difference {:e}\n\
+         {}\n",
+        r.records,
+        r.undecodable,
+        r.detections,
+        r.selected,
+        r.no_pose,
+        r.resets,
+        r.recorded_steps,
+        r.replayed_steps,
+        r.matched.len(),
+        r.only_recorded.len(),
+        r.only_replayed.len(),
+        r.max_abs_diff(),
+        if r.identical() { "bit-identical" } else { "NOT identical" }
+    )
+}
