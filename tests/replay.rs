@@ -27,6 +27,9 @@ async fn fly(tlog: &Path) -> RunConfig {
     let fake = FakeAutopilot::start(FakeConfig { custom_mode: px4.offboard_mode(), ..px4 }).await;
     let mut c = config_for(&fake, EngageMode::Manual);
     c.runtime.lost_s = 30.0;
+    // The filter would bridge the ~1 s gap on its own: only the runtime's reset (recorded as
+    // TGT_RESET) drops it, so the replay must follow that record to match.
+    c.estimator.max_dt_s = 5.0;
     c.tlog.path = Some(tlog.to_path_buf());
     let run = runtime::start(c.clone()).await.unwrap();
     fake.wait_until(T, "telemetry flowing", |s| s.count(is_setpoint) >= 10).await;
@@ -65,7 +68,7 @@ async fn a_recorded_flight_replays_bit_identically_and_only_with_its_own_estimat
 
     let r = replay_file(&cfg, &tlog);
     assert!(r.recorded_steps >= 40, "{r:?}");
-    assert!(r.resets >= 1, "the loss dropped the filter: {r:?}");
+    assert!(r.resets >= 1, "the loss dropped the filter: {} steps", r.recorded_steps);
     assert_eq!(r.no_pose, 0, "{r:?}");
     assert_eq!(r.matched.len() as u64, r.recorded_steps, "{:?} {:?}", r.only_recorded, r.only_replayed);
     assert_eq!(r.replayed_steps, r.recorded_steps);
