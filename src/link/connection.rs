@@ -60,7 +60,13 @@ pub fn unix_now_us() -> u64 {
 
 /// Companion wall clock: seconds since the UNIX epoch.
 pub fn unix_now_s() -> f64 {
-    unix_now_us() as f64 * 1e-6
+    unix_us_to_s(unix_now_us())
+}
+
+/// Whole microseconds (a tlog timestamp) as seconds. The live loop and the replay both
+/// convert receipt times with this one function, so the pose tracker sees the same numbers.
+pub fn unix_us_to_s(t_unix_us: u64) -> f64 {
+    t_unix_us as f64 * 1e-6
 }
 
 /// The `[link]` section: how to reach the autopilot. Who the autopilot is and the signing

@@ -38,7 +38,7 @@ use crate::detection::udp::UdpSource;
 use crate::detection::{DetectionCounters, DetectionSource, Frame as DetFrame, Validator};
 use crate::estimator::{Fusion, TargetEstimator};
 use crate::geometry::VehicleState;
-use crate::link::connection::{self, unix_now_s, unix_now_us, LinkError, LinkRx, LinkTx, Verdict};
+use crate::link::connection::{self, unix_now_s, unix_now_us, unix_us_to_s, LinkError, LinkRx, LinkTx, Verdict};
 use crate::link::dialect::{self as apm, MavMessage, CAMERA_TRACKING_IMAGE_STATUS_DATA};
 use crate::link::flavour::{Autopilot, ModeRequest};
 use crate::link::messages::{self, Target};
@@ -413,7 +413,7 @@ impl Live {
         self.record_frame(v.t_unix_us, v.frame.bytes());
         // Rejections are counted by the inbound filter (read in `finish`).
         let Ok(a) = v.outcome else { return Ok(()) };
-        let t = v.t_unix_us as f64 * 1e-6;
+        let t = unix_us_to_s(v.t_unix_us);
         match &a.msg {
             MavMessage::CAMERA_TRACKING_IMAGE_STATUS(s) if self.is_our_camera(a.header.component_id) => {
                 self.on_camera_status(s, t).await
@@ -558,6 +558,9 @@ impl Live {
                 Action::RequestMode(goal) => self.request_mode(goal).await?,
                 Action::Status(s) => self.status(s).await?,
                 Action::ResetEstimator => {
+                    // Recorded so a replay resets at the same point of the stream.
+                    let marker = self.records.reset(unix_now_us());
+                    self.record_only(&marker);
                     self.estimator.reset();
                     self.selector.reset();
                     self.shadow = None;
