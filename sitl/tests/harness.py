@@ -283,11 +283,11 @@ class Companion:
                                           rates[0], rates[1], rates[2], thrust)
 
     def command(self, command: int, *params: float, timeout: float = 3.0,
-                target_system: int = 1, target_component: int = 1) -> int:
-        """COMMAND_LONG with MAVSDK-like retries; returns the ack's result."""
+                target_system: int = 1, target_component: int = 1, attempts: int = 4) -> int:
+        """COMMAND_LONG with MAVSDK-like retries (4 tries by default); returns the ack's result."""
         p = list(params) + [0.0] * (7 - len(params))
-        for attempt in range(4):
-            self.mav.command_long_send(target_system, target_component, command, attempt, *p)
+        for attempt in range(attempts):
+            self.mav.command_long_send(target_system, target_component, command, min(attempt, 255), *p)
             ack = self.wait_for(lambda m: m.command == command, timeout=timeout / 4,
                                 types=["COMMAND_ACK"], raise_on_timeout=False)
             if ack is not None:
@@ -300,8 +300,8 @@ class Companion:
     def set_mode_ap(self, number: int) -> int:
         return self.command(mavlink.MAV_CMD_DO_SET_MODE, 1, number)
 
-    def arm(self, arm: bool = True) -> int:
-        return self.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1 if arm else 0)
+    def arm(self, arm: bool = True, attempts: int = 4) -> int:
+        return self.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1 if arm else 0, attempts=attempts)
 
     # -- receiving
     def _recv(self, timeout: float):

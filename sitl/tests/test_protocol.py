@@ -213,13 +213,15 @@ def test_latency_delays_replies(mock, companion):
 def test_loss_and_garbage_survivable(mock, companion):
     h = mock("--loss", "0.3", "--garbage", "30", "--seed", "1")
     c = companion(h.companion_port)
-    assert c.arm() == mavlink.MAV_RESULT_ACCEPTED  # with retries
+    # 30% loss each way: one round trip succeeds with p = 0.49, so 4 tries fail 7% of the
+    # time; 16 tries fail with p = 2e-5.
+    assert c.arm(attempts=16) == mavlink.MAV_RESULT_ACCEPTED
     # The client's own garbage and a bad-CRC frame do not break the mock's parser.
     c.conn.write(b"\xfd\x09garbage" * 5)
     frame = bytearray(c.mav.heartbeat_encode(18, 8, 0, 0, 4).pack(c.mav))
     frame[-1] ^= 0xFF
     c.conn.write(bytes(frame))
-    assert c.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0) == mavlink.MAV_RESULT_ACCEPTED
+    assert c.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, attempts=16) == mavlink.MAV_RESULT_ACCEPTED
     n = sum(1 for _ in range(200) if c.wait_for(types=["ATTITUDE"], timeout=1))
     assert n == 200
     assert h.proc.poll() is None
