@@ -10,6 +10,8 @@
 //! camera turns at a constant angular velocity `w_e` (in `e` axes) over an interval, so
 //! `R_ne(τ) = R_ne(0) exp([w_e]× τ)`, and moves at a constant NED velocity `v_c`.
 
+use std::ops::{Add, Mul, Neg, Sub};
+
 use nalgebra::{Matrix3, Rotation3, SMatrix, SVector, Vector3};
 
 use super::config::{AreaMeasurement, Shape, TargetConfig};
@@ -43,20 +45,88 @@ impl CameraMotion {
     }
 }
 
+/// The arithmetic the feature derivative and RK4 need, so one text serves one state
+/// (`f64`) and many at once (`Lanes`, the same operation across sigma points, which the
+/// compiler vectorises).
+pub trait Real:
+    Copy
+    + Add<Output = Self>
+    + Sub<Output = Self>
+    + Mul<Output = Self>
+    + Neg<Output = Self>
+    + Add<f64, Output = Self>
+    + Sub<f64, Output = Self>
+    + Mul<f64, Output = Self>
+{
+}
+
+impl Real for f64 {}
+
+/// `C` values operated on element by element.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Lanes<const C: usize>(pub [f64; C]);
+
+macro_rules! lanes_op {
+    ($tr:ident, $f:ident, $op:tt) => {
+        impl<const C: usize> $tr for Lanes<C> {
+            type Output = Self;
+            #[inline(always)]
+            fn $f(mut self, o: Self) -> Self {
+                for (a, b) in self.0.iter_mut().zip(o.0) {
+                    *a = *a $op b;
+                }
+                self
+            }
+        }
+        impl<const C: usize> $tr<f64> for Lanes<C> {
+            type Output = Self;
+            #[inline(always)]
+            fn $f(mut self, o: f64) -> Self {
+                for a in self.0.iter_mut() {
+                    *a = *a $op o;
+                }
+                self
+            }
+        }
+    };
+}
+lanes_op!(Add, add, +);
+lanes_op!(Sub, sub, -);
+lanes_op!(Mul, mul, *);
+
+impl<const C: usize> Neg for Lanes<C> {
+    type Output = Self;
+    #[inline(always)]
+    fn neg(self) -> Self {
+        Lanes(self.0.map(|a| -a))
+    }
+}
+
+impl<const C: usize> Real for Lanes<C> {}
+
 /// Time derivative of the image features `[x1, x2, x3]` (paper eq. `dynamic`, DESIGN.md
 /// "Estimator"), with the target and camera velocities in `e` axes.
 pub fn feature_derivative(f: &Vector3<f64>, vq_e: &Vector3<f64>, vc_e: &Vector3<f64>, w_e: &Vector3<f64>) -> Vector3<f64> {
-    let (x1, x2, x3) = (f.x, f.y, f.z);
+    Vector3::from(features_rate(&[f.x, f.y, f.z], &[vq_e.x, vq_e.y, vq_e.z], vc_e, w_e))
+}
+
+/// `feature_derivative` on any `Real` (products grouped as written there, so the rounding
+/// is the same for every `T`).
+#[inline(always)]
+fn features_rate<T: Real>(f: &[T; 3], vq_e: &[T; 3], vc_e: &Vector3<f64>, w_e: &Vector3<f64>) -> [T; 3] {
+    let [x1, x2, x3] = *f;
     let (wx, wy, wz) = (w_e.x, w_e.y, w_e.z);
-    let z1 = wz * x2 - wy - wy * x1 * x1 + wx * x1 * x2;
-    let z2 = -wz * x1 + wx + wx * x2 * x2 - wy * x1 * x2;
-    let e1 = (vc_e.z * x1 - vc_e.x) * x3;
-    let e2 = (vc_e.z * x2 - vc_e.y) * x3;
-    Vector3::new(
-        vq_e.x * x3 - vq_e.z * x1 * x3 + z1 + e1,
-        vq_e.y * x3 - vq_e.z * x2 * x3 + z2 + e2,
-        -vq_e.z * x3 * x3 + vc_e.z * x3 * x3 - (wy * x1 - wx * x2) * x3,
-    )
+    // wz x2 − wy − wy x1² + wx x1 x2
+    let z1 = x2 * wz - wy - x1 * wy * x1 + x1 * wx * x2;
+    // −wz x1 + wx + wx x2² − wy x1 x2
+    let z2 = x1 * -wz + wx + x2 * wx * x2 - x1 * wy * x2;
+    let e1 = (x1 * vc_e.z - vc_e.x) * x3;
+    let e2 = (x2 * vc_e.z - vc_e.y) * x3;
+    [
+        vq_e[0] * x3 - vq_e[2] * x1 * x3 + z1 + e1,
+        vq_e[1] * x3 - vq_e[2] * x2 * x3 + z2 + e2,
+        -vq_e[2] * x3 * x3 + x3 * vc_e.z * x3 - (x1 * wy - x2 * wx) * x3,
+    ]
 }
 
 /// Time derivative of the whole state: the features', `r_q' = v_q`, `v_q' = 0`.
@@ -114,27 +184,54 @@ impl ProcessModel<N_X> for TargetProcess {
     }
 
     fn propagate(&self, x0: &StateVector) -> StateVector {
+        self.propagate_columns(&SMatrix::<f64, N_X, 1>::from(x0.data.0)).column(0).into_owned()
+    }
+
+    /// Many states at once: the RK4 runs on `Lanes` of `W` states (what fits the vector
+    /// registers; the last group is padded with copies of its first state).
+    fn propagate_columns<const C: usize>(&self, xs: &SMatrix<f64, N_X, C>) -> SMatrix<f64, N_X, C> {
+        const W: usize = 4;
+        let T = self.h_s * self.substeps as f64;
+        let mut out = *xs;
+        for p0 in (0..C).step_by(W) {
+            let col = |l: usize| if p0 + l < C { p0 + l } else { p0 };
+            let row = |i: usize| Lanes::<W>(std::array::from_fn(|l| xs[(i, col(l))]));
+            let f = self.integrate_features([row(X1), row(X2), row(X3)], &[row(VEL), row(VEL + 1), row(VEL + 2)]);
+            for l in 0..W.min(C - p0) {
+                for i in 0..3 {
+                    out[(X1 + i, p0 + l)] = f[i].0[l];
+                    out[(POS + i, p0 + l)] = xs[(POS + i, p0 + l)] + xs[(VEL + i, p0 + l)] * T;
+                }
+            }
+        }
+        out
+    }
+}
+
+impl TargetProcess {
+    /// RK4 of the features over the interval, the target velocity `v_q` (NED) constant.
+    #[inline(always)]
+    fn integrate_features<T: Real>(&self, mut f: [T; 3], v_q: &[T; 3]) -> [T; 3] {
         let h = self.h_s;
-        let v_q = x0.fixed_rows::<3>(VEL).into_owned();
-        let d = |k: usize, f: &Vector3<f64>, vq_e: &Vector3<f64>| feature_derivative(f, vq_e, &self.vc_e[k], &self.w_e);
-        let mut f = x0.fixed_rows::<3>(X1).into_owned();
-        let mut vq_a = self.R_en[0] * v_q;
+        let rotate = |k: usize| -> [T; 3] {
+            let R = &self.R_en[k];
+            std::array::from_fn(|i| v_q[0] * R[(i, 0)] + v_q[1] * R[(i, 1)] + v_q[2] * R[(i, 2)])
+        };
+        let d = |k: usize, f: &[T; 3], vq_e: &[T; 3]| features_rate(f, vq_e, &self.vc_e[k], &self.w_e);
+        let step = |f: &[T; 3], k: &[T; 3], t: f64| -> [T; 3] { std::array::from_fn(|i| f[i] + k[i] * t) };
+        let mut vq_a = rotate(0);
         for s in 0..self.substeps {
             let (a, m, b) = (2 * s, 2 * s + 1, 2 * s + 2);
-            let vq_m = self.R_en[m] * v_q;
-            let vq_b = self.R_en[b] * v_q;
+            let vq_m = rotate(m);
+            let vq_b = rotate(b);
             let k1 = d(a, &f, &vq_a);
-            let k2 = d(m, &(f + k1 * (0.5 * h)), &vq_m);
-            let k3 = d(m, &(f + k2 * (0.5 * h)), &vq_m);
-            let k4 = d(b, &(f + k3 * h), &vq_b);
-            f += (k1 + (k2 + k3) * 2.0 + k4) * (h / 6.0);
+            let k2 = d(m, &step(&f, &k1, 0.5 * h), &vq_m);
+            let k3 = d(m, &step(&f, &k2, 0.5 * h), &vq_m);
+            let k4 = d(b, &step(&f, &k3, h), &vq_b);
+            f = std::array::from_fn(|i| f[i] + (k1[i] + (k2[i] + k3[i]) * 2.0 + k4[i]) * (h / 6.0));
             vq_a = vq_b;
         }
-        let mut x = *x0;
-        x.fixed_rows_mut::<3>(X1).copy_from(&f);
-        let r_q = x0.fixed_rows::<3>(POS) + v_q * (h * self.substeps as f64);
-        x.fixed_rows_mut::<3>(POS).copy_from(&r_q);
-        x
+        f
     }
 }
 
@@ -463,6 +560,23 @@ mod tests {
             tail.rows_mut(0, POS).fill(0.0);
             let diff = h.measure(&(x + tail)) - h.measure(&x);
             assert!((diff - h.linear(&tail)).norm() < 1e-12, "{diff}");
+        }
+    }
+
+    #[test]
+    fn many_states_at_once_propagate_as_each_alone() {
+        let motion = CameraMotion {
+            R_ne0: Rotation3::new(Vector3::new(-0.4, 0.1, 2.0)),
+            w_e_radps: Vector3::new(0.3, 0.2, -0.5),
+            v_c_ned_mps: Vector3::new(-1.0, 0.5, 0.3),
+        };
+        let f = TargetProcess::new(&motion, 0.12);
+        // 7 columns: one full group of lanes and a padded one.
+        let xs = SMatrix::<f64, N_X, 7>::from_fn(|i, p| 0.1 * (i as f64 + 1.0) * (1.0 + 0.3 * p as f64) - 0.2 * (i % 3) as f64);
+        let all = f.propagate_columns(&xs);
+        for p in 0..7 {
+            let one = f.propagate(&xs.column(p).into_owned());
+            assert_eq!(all.column(p), one.column(0), "column {p}");
         }
     }
 

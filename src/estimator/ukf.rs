@@ -51,6 +51,15 @@ pub trait ProcessModel<const N: usize> {
     fn linear(&self, dx: &SVector<f64, N>) -> SVector<f64, N> {
         self.propagate(dx) - self.propagate(&SVector::zeros())
     }
+    /// `propagate` at every column of `xs`; a model overrides it to evaluate many states
+    /// at once (SIMD across them).
+    fn propagate_columns<const C: usize>(&self, xs: &SMatrix<f64, N, C>) -> SMatrix<f64, N, C> {
+        let mut out = *xs;
+        for (mut o, x) in out.column_iter_mut().zip(xs.column_iter()) {
+            o.copy_from(&self.propagate(&x.into_owned()));
+        }
+        out
+    }
 }
 
 /// A measurement model with `M` rows.
@@ -157,6 +166,19 @@ impl<const N: usize> SigmaRoot<N> {
         SVector::from_column_slice(&self.S.as_slice()[k * N..(k + 1) * N])
     }
 
+    /// All sigma points as columns: `x`, then `x + S_k`, then `x − S_k` (`L = 2N + 1`).
+    fn points<const L: usize>(&self) -> SMatrix<f64, N, L> {
+        let mut p = SMatrix::<f64, N, L>::zeros();
+        for (j, mut col) in p.column_iter_mut().enumerate() {
+            col.copy_from(&self.x);
+            if j >= 1 {
+                let (k, sign) = if j <= N { (j - 1, 1.0) } else { (j - 1 - N, -1.0) };
+                col.axpy(sign, &self.S.column(k), 1.0);
+            }
+        }
+        p
+    }
+
     /// The sigma point `x + S_k` (`sign` 1) or `x − S_k` (`sign` −1).
     fn point(&self, k: usize, sign: f64) -> SVector<f64, N> {
         let mut p = self.x;
@@ -243,12 +265,7 @@ impl<const N: usize, const L: usize> Ukf<N, L> {
     /// whether jitter was needed.
     pub fn sigma_points(&self, b: &Belief<N>) -> Result<(SMatrix<f64, N, L>, bool), UkfError> {
         let root = self.sigma_root(b)?;
-        let points = SMatrix::<f64, N, L>::from_fn(|i, j| match j {
-            0 => root.x[i],
-            j if j <= N => root.point(j - 1, 1.0)[i],
-            j => root.point(j - N - 1, -1.0)[i],
-        });
-        Ok((points, root.jittered))
+        Ok((root.points(), root.jittered))
     }
 
     fn sigma_root(&self, b: &Belief<N>) -> Result<SigmaRoot<N>, UkfError> {
@@ -260,12 +277,13 @@ impl<const N: usize, const L: usize> Ukf<N, L> {
     pub fn predict<F: ProcessModel<N>>(&self, prior: &Belief<N>, f: &F, Q: &SMatrix<f64, N, N>) -> Result<Prediction<N>, UkfError> {
         let root = self.sigma_root(prior)?;
         let nonlinear = F::AFFINE_FROM.min(N);
-        let y0 = f.propagate(&root.x);
+        let ys = f.propagate_columns(&root.points::<L>());
+        let y = |j: usize| ys.fixed_columns::<1>(j).into_owned();
         // Every pair has a curvature in the nonlinear rows; the affine rows have none and
         // their difference is 2 F S_k.
-        let mut pairs = Pairs::<N, N>::new(y0.into(), N, nonlinear);
+        let mut pairs = Pairs::<N, N>::new(y(0).into(), N, nonlinear);
         for k in 0..N {
-            pairs.set(k, &f.propagate(&root.point(k, 1.0)), &f.propagate(&root.point(k, -1.0)), nonlinear);
+            pairs.set(k, &y(1 + k), &y(1 + N + k), nonlinear);
             if nonlinear < N {
                 let g = f.linear(&root.column(k));
                 for i in nonlinear..N {
@@ -355,17 +373,17 @@ impl<const N: usize, const L: usize> Ukf<N, L> {
     ) -> Result<Correction<N, M>, UkfError> {
         let S = mp.Pzz + R;
         let l = cholesky(&S).ok_or(UkfError::InnovationNotPositiveDefinite)?;
-        // With S = L Lᵀ and B = L⁻¹ Pxzᵀ: K = Pxz S⁻¹ = (L⁻ᵀ B)ᵀ and K S Kᵀ = Bᵀ B.
-        let B = forward_solve(&l, &mp.Pxz.transpose());
-        let K = back_solve(&l, &B).transpose();
+        // With S = L Lᵀ and B = L⁻¹ Pxzᵀ: K = Pxz S⁻¹ = (L⁻ᵀ B)ᵀ and K S Kᵀ = Bᵀ B. The
+        // solves run on rows: the rows of Pxzᵀ are Pxz's columns, those of Kᵀ K's.
+        let B = forward_rows(&l, mp.Pxz.data.0);
+        let K = SMatrix::<f64, N, M>::from(back_rows(&l, B));
         let nu = z - mp.z;
         let e = forward_solve(&l, &nu);
         let nis = e.dot(&e);
         let x = predicted.x + K * nu;
-        // P⁺ = P⁻ − Bᵀ B, as rank-one updates by the rows of B (the columns of Bᵀ), in
-        // the lower triangle.
+        // P⁺ = P⁻ − Bᵀ B, as rank-one updates by the rows of B, in the lower triangle.
         let mut P = predicted.P.data.0;
-        for r in &B.transpose().data.0 {
+        for r in &B {
             add_outer_lower(&mut P, -1.0, r, N);
         }
         let belief = Belief { x, P: mirror_lower(P) };
@@ -468,32 +486,51 @@ pub fn cholesky_solve<const D: usize, const K: usize>(l: &SMatrix<f64, D, D>, b:
 
 /// Solves `L X = B` (forward substitution), `L` lower triangular.
 pub fn forward_solve<const D: usize, const K: usize>(l: &SMatrix<f64, D, D>, b: &SMatrix<f64, D, K>) -> SMatrix<f64, D, K> {
-    let mut x = *b;
-    for col in x.as_mut_slice().chunks_exact_mut(D) {
-        for i in 0..D {
-            let mut s = col[i];
-            for k in 0..i {
-                s -= l[(i, k)] * col[k];
-            }
-            col[i] = s / l[(i, i)];
-        }
-    }
-    x
+    SMatrix::<f64, K, D>::from(forward_rows(l, b.transpose().data.0)).transpose()
 }
 
 /// Solves `Lᵀ X = B` (back substitution), `L` lower triangular.
 pub fn back_solve<const D: usize, const K: usize>(l: &SMatrix<f64, D, D>, b: &SMatrix<f64, D, K>) -> SMatrix<f64, D, K> {
-    let mut x = *b;
-    for col in x.as_mut_slice().chunks_exact_mut(D) {
-        for i in (0..D).rev() {
-            let mut s = col[i];
-            for k in i + 1..D {
-                s -= l[(k, i)] * col[k];
+    SMatrix::<f64, K, D>::from(back_rows(l, b.transpose().data.0)).transpose()
+}
+
+/// `L X = B` with `B` and `X` as rows (`rows[i]` is row `i`): each step is AXPYs across all
+/// right-hand sides at once.
+fn forward_rows<const D: usize, const K: usize>(l: &SMatrix<f64, D, D>, mut rows: [[f64; K]; D]) -> [[f64; K]; D] {
+    for i in 0..D {
+        let (done, rest) = rows.split_at_mut(i);
+        let row = &mut rest[0];
+        for (k, xk) in done.iter().enumerate() {
+            let lik = l[(i, k)];
+            for (r, x) in row.iter_mut().zip(xk) {
+                *r -= lik * x;
             }
-            col[i] = s / l[(i, i)];
+        }
+        let inv = 1.0 / l[(i, i)];
+        for r in row.iter_mut() {
+            *r *= inv;
         }
     }
-    x
+    rows
+}
+
+/// `Lᵀ X = B` with `B` and `X` as rows.
+fn back_rows<const D: usize, const K: usize>(l: &SMatrix<f64, D, D>, mut rows: [[f64; K]; D]) -> [[f64; K]; D] {
+    for i in (0..D).rev() {
+        let (head, done) = rows.split_at_mut(i + 1);
+        let row = &mut head[i];
+        for (k, xk) in done.iter().enumerate() {
+            let lki = l[(i + 1 + k, i)];
+            for (r, x) in row.iter_mut().zip(xk) {
+                *r -= lki * x;
+            }
+        }
+        let inv = 1.0 / l[(i, i)];
+        for r in row.iter_mut() {
+            *r *= inv;
+        }
+    }
+    rows
 }
 
 /// Lower Cholesky factor of a symmetric matrix, with a jitter fallback: returns the factor
