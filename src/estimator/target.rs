@@ -173,6 +173,7 @@ impl ProcessModel<N_X> for TargetProcess {
     /// `r_q += v_q dt`, `v_q` constant: the rows from the position on are linear.
     const AFFINE_FROM: usize = POS;
 
+    #[inline(always)]
     fn linear(&self, dx: &StateVector) -> StateVector {
         let T = self.h_s * self.substeps as f64;
         let mut y = StateVector::zeros();
@@ -361,6 +362,7 @@ impl MeasurementModel<N_X, Z_ROWS> for FullMeasurement<'_> {
     /// with coefficient 1, on the target's position.
     const AFFINE_FROM: usize = POS;
 
+    #[inline(always)]
     fn linear(&self, dx: &StateVector) -> SVector<f64, Z_ROWS> {
         SVector::<f64, Z_ROWS>::from([0.0, 0.0, 0.0, dx[POS], dx[POS + 1], dx[POS + 2]])
     }

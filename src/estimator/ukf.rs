@@ -168,15 +168,16 @@ impl<const N: usize> SigmaRoot<N> {
 
     /// All sigma points as columns: `x`, then `x + S_k`, then `x − S_k` (`L = 2N + 1`).
     fn points<const L: usize>(&self) -> SMatrix<f64, N, L> {
-        let mut p = SMatrix::<f64, N, L>::zeros();
-        for (j, mut col) in p.column_iter_mut().enumerate() {
-            col.copy_from(&self.x);
-            if j >= 1 {
-                let (k, sign) = if j <= N { (j - 1, 1.0) } else { (j - 1 - N, -1.0) };
-                col.axpy(sign, &self.S.column(k), 1.0);
+        let mut p = [[0.0; N]; L];
+        let x = self.x.as_slice();
+        p[0].copy_from_slice(x);
+        for (k, sk) in self.S.as_slice().chunks_exact(N).enumerate() {
+            for (i, (xi, si)) in x.iter().zip(sk).enumerate() {
+                p[1 + k][i] = xi + si;
+                p[1 + N + k][i] = xi - si;
             }
         }
-        p
+        SMatrix::from(p)
     }
 
     /// The sigma point `x + S_k` (`sign` 1) or `x − S_k` (`sign` −1).
@@ -191,24 +192,23 @@ impl<const N: usize> SigmaRoot<N> {
 
 /// A function's values at the sigma points, grouped by pairs: the centre value `y0` and, per
 /// column `k` of the square root, the difference `D_k = y(x + S_k) − y(x − S_k)` and the
-/// curvature `A_k = y(x + S_k) + y(x − S_k) − 2 y0`. `A` is zero in the columns from `a_cols`
-/// on and in the rows from `a_rows` on (where the function is affine).
+/// curvature `A_k = y(x + S_k) + y(x − S_k) − 2 y0`. Where the function is affine, `A` is
+/// zero: in the columns from `a_cols` on or in the rows from `a_rows` on (the bounds are
+/// arguments, not fields, so that they stay compile-time constants where they are).
 struct Pairs<const R: usize, const N: usize> {
     y0: [f64; R],
     D: [[f64; R]; N],
     A: [[f64; R]; N],
-    a_cols: usize,
-    a_rows: usize,
 }
 
 impl<const R: usize, const N: usize> Pairs<R, N> {
-    fn new(y0: [f64; R], a_cols: usize, a_rows: usize) -> Self {
-        Self { y0, D: [[0.0; R]; N], A: [[0.0; R]; N], a_cols: a_cols.min(N), a_rows: a_rows.min(R) }
+    fn new(y0: [f64; R]) -> Self {
+        Self { y0, D: [[0.0; R]; N], A: [[0.0; R]; N] }
     }
 
     /// Stores the pair `(y(x + S_k), y(x − S_k))` of column `k`, rows `..rows`.
     #[inline(always)]
-    fn set(&mut self, k: usize, plus: &SVector<f64, R>, minus: &SVector<f64, R>, rows: usize) {
+    fn set(&mut self, k: usize, plus: &[f64], minus: &[f64], rows: usize) {
         for i in 0..rows {
             self.D[k][i] = plus[i] - minus[i];
             self.A[k][i] = (plus[i] - self.y0[i]) + (minus[i] - self.y0[i]);
@@ -278,12 +278,12 @@ impl<const N: usize, const L: usize> Ukf<N, L> {
         let root = self.sigma_root(prior)?;
         let nonlinear = F::AFFINE_FROM.min(N);
         let ys = f.propagate_columns(&root.points::<L>());
-        let y = |j: usize| ys.fixed_columns::<1>(j).into_owned();
+        let y = |j: usize| &ys.as_slice()[j * N..(j + 1) * N];
         // Every pair has a curvature in the nonlinear rows; the affine rows have none and
         // their difference is 2 F S_k.
-        let mut pairs = Pairs::<N, N>::new(y(0).into(), N, nonlinear);
+        let mut pairs = Pairs::<N, N>::new(ys.column(0).into_owned().into());
         for k in 0..N {
-            pairs.set(k, &y(1 + k), &y(1 + N + k), nonlinear);
+            pairs.set(k, y(1 + k), y(1 + N + k), nonlinear);
             if nonlinear < N {
                 let g = f.linear(&root.column(k));
                 for i in nonlinear..N {
@@ -294,7 +294,7 @@ impl<const N: usize, const L: usize> Ukf<N, L> {
         if !pairs.is_finite() {
             return Err(UkfError::NonFinite);
         }
-        let (x, spread) = self.moments(&pairs);
+        let (x, spread) = self.moments(&pairs, N, nonlinear);
         Ok(Prediction { belief: Belief { x, P: spread + Q }, spread, jittered: root.jittered })
     }
 
@@ -306,10 +306,10 @@ impl<const N: usize, const L: usize> Ukf<N, L> {
     ) -> Result<MeasurementPrediction<N, M>, UkfError> {
         let root = self.sigma_root(predicted)?;
         let nonlinear = H::AFFINE_FROM.min(N);
-        let mut pairs = Pairs::<M, N>::new(h.measure(&root.x).into(), nonlinear, M);
+        let mut pairs = Pairs::<M, N>::new(h.measure(&root.x).into());
         for k in 0..N {
             if k < nonlinear {
-                pairs.set(k, &h.measure(&root.point(k, 1.0)), &h.measure(&root.point(k, -1.0)), M);
+                pairs.set(k, h.measure(&root.point(k, 1.0)).as_slice(), h.measure(&root.point(k, -1.0)).as_slice(), M);
             } else {
                 // S_k is zero in the nonlinear states: h(x ± S_k) = h(x) ± H S_k.
                 let g = h.linear(&root.column(k));
@@ -321,7 +321,7 @@ impl<const N: usize, const L: usize> Ukf<N, L> {
         if !pairs.is_finite() {
             return Err(UkfError::NonFinite);
         }
-        let (z, Pzz) = self.moments(&pairs);
+        let (z, Pzz) = self.moments(&pairs, nonlinear, M);
         // The state deviations are 0 and ±S_k, with equal weights W: Pxz = W Σ_k S_k D_kᵀ.
         let Pxz = lower_times_pairs(&root.S, self.wc[1], &pairs.D);
         Ok(MeasurementPrediction { z, Pzz, Pxz, jittered: root.jittered })
@@ -334,9 +334,9 @@ impl<const N: usize, const L: usize> Ukf<N, L> {
     /// `spread = Wc_0 c cᵀ + 2W Σ_k m_k m_kᵀ + (W/2) Σ_k D_k D_kᵀ`. Exactly the unscented
     /// transform, with half the outer products (and only their lower triangles).
     #[inline(always)]
-    fn moments<const R: usize>(&self, p: &Pairs<R, N>) -> (SVector<f64, R>, SMatrix<f64, R, R>) {
+    fn moments<const R: usize>(&self, p: &Pairs<R, N>, cols: usize, rows: usize) -> (SVector<f64, R>, SMatrix<f64, R, R>) {
         let w = self.wc[1];
-        let (rows, cols) = (p.a_rows, p.a_cols);
+        let (cols, rows) = (cols.min(N), rows.min(R));
         let mut c = [0.0; R];
         for a in &p.A[..cols] {
             for (ci, ai) in c[..rows].iter_mut().zip(a) {
@@ -454,29 +454,40 @@ pub fn symmetric<const D: usize>(a: &SMatrix<f64, D, D>) -> SMatrix<f64, D, D> {
 /// Lower Cholesky factor `L` (`L Lᵀ = A`) of a symmetric matrix, from its lower triangle;
 /// `None` unless it is numerically positive definite (a NaN fails too). Written out for
 /// these small static sizes (nalgebra's generic factorisation and solves cost several
-/// times more here).
+/// times more here). Computed as `A = L̃ D L̃ᵀ`, then `L = L̃ √D`: the chain from one pivot
+/// to the next is a reciprocal and two products, with no square root in it (the small
+/// factorisations here are latency-bound).
 pub fn cholesky<const D: usize>(a: &SMatrix<f64, D, D>) -> Option<SMatrix<f64, D, D>> {
-    // cols[j][i] = L(i, j): column-major, like SMatrix.
-    let mut cols = [[0.0f64; D]; D];
+    // Column-major like SMatrix: c[j][i] = (i, j). c = L̃ D (unscaled column), u = L̃.
+    let mut c = [[0.0f64; D]; D];
+    let mut u = [[0.0f64; D]; D];
     for j in 0..D {
-        let mut d = a[(j, j)];
-        for c in &cols[..j] {
-            d -= c[j] * c[j];
+        let (u_done, u_rest) = u.split_at_mut(j);
+        for i in j..D {
+            let mut s = a[(i, j)];
+            for (uk, ck) in u_done.iter().zip(&c[..j]) {
+                s -= uk[i] * ck[j];
+            }
+            c[j][i] = s;
         }
+        let d = c[j][j];
         if !(d > 0.0) {
             return None;
         }
-        let ljj = d.sqrt();
-        cols[j][j] = ljj;
-        for i in j + 1..D {
-            let mut s = a[(i, j)];
-            for c in &cols[..j] {
-                s -= c[i] * c[j];
-            }
-            cols[j][i] = s / ljj;
+        let inv = 1.0 / d;
+        for (ui, ci) in u_rest[0][j..].iter_mut().zip(&c[j][j..]) {
+            *ui = ci * inv;
         }
     }
-    Some(SMatrix::from(cols))
+    let mut l = [[0.0f64; D]; D];
+    for j in 0..D {
+        let r = c[j][j].sqrt();
+        for (li, ui) in l[j][j + 1..].iter_mut().zip(&u[j][j + 1..]) {
+            *li = ui * r;
+        }
+        l[j][j] = r;
+    }
+    Some(SMatrix::from(l))
 }
 
 /// Solves `L Lᵀ X = B` by forward and back substitution, `L` from `cholesky`.
