@@ -10,7 +10,7 @@
 //! camera turns at a constant angular velocity `w_e` (in `e` axes) over an interval, so
 //! `R_ne(τ) = R_ne(0) exp([w_e]× τ)`, and moves at a constant NED velocity `v_c`.
 
-use std::ops::{Add, Mul, Neg, Sub};
+use std::ops::{Add, Mul, Sub};
 
 use nalgebra::{Matrix3, Rotation3, SMatrix, SVector, Vector3};
 
@@ -53,7 +53,6 @@ pub trait Real:
     + Add<Output = Self>
     + Sub<Output = Self>
     + Mul<Output = Self>
-    + Neg<Output = Self>
     + Add<f64, Output = Self>
     + Sub<f64, Output = Self>
     + Mul<f64, Output = Self>
@@ -94,14 +93,6 @@ lanes_op!(Add, add, +);
 lanes_op!(Sub, sub, -);
 lanes_op!(Mul, mul, *);
 
-impl<const C: usize> Neg for Lanes<C> {
-    type Output = Self;
-    #[inline(always)]
-    fn neg(self) -> Self {
-        Lanes(self.0.map(|a| -a))
-    }
-}
-
 impl<const C: usize> Real for Lanes<C> {}
 
 /// Time derivative of the image features `[x1, x2, x3]` (paper eq. `dynamic`, DESIGN.md
@@ -110,22 +101,19 @@ pub fn feature_derivative(f: &Vector3<f64>, vq_e: &Vector3<f64>, vc_e: &Vector3<
     Vector3::from(features_rate(&[f.x, f.y, f.z], &[vq_e.x, vq_e.y, vq_e.z], vc_e, w_e))
 }
 
-/// `feature_derivative` on any `Real` (products grouped as written there, so the rounding
-/// is the same for every `T`).
+/// `feature_derivative` on any `Real`, regrouped around the target's velocity relative to
+/// the camera (the same polynomial in fewer products: 16 instead of 27).
 #[inline(always)]
 fn features_rate<T: Real>(f: &[T; 3], vq_e: &[T; 3], vc_e: &Vector3<f64>, w_e: &Vector3<f64>) -> [T; 3] {
     let [x1, x2, x3] = *f;
     let (wx, wy, wz) = (w_e.x, w_e.y, w_e.z);
-    // wz x2 − wy − wy x1² + wx x1 x2
-    let z1 = x2 * wz - wy - x1 * wy * x1 + x1 * wx * x2;
-    // −wz x1 + wx + wx x2² − wy x1 x2
-    let z2 = x1 * -wz + wx + x2 * wx * x2 - x1 * wy * x2;
-    let e1 = (x1 * vc_e.z - vc_e.x) * x3;
-    let e2 = (x2 * vc_e.z - vc_e.y) * x3;
+    let (vx, vy, vz) = (vq_e[0] - vc_e.x, vq_e[1] - vc_e.y, vq_e[2] - vc_e.z);
+    // x1' = x3 (vx − vz x1) + wz x2 − wy (1 + x1²) + wx x1 x2, and symmetrically for x2;
+    // x3' = −x3 (vz x3 + wy x1 − wx x2).
     [
-        vq_e[0] * x3 - vq_e[2] * x1 * x3 + z1 + e1,
-        vq_e[1] * x3 - vq_e[2] * x2 * x3 + z2 + e2,
-        -vq_e[2] * x3 * x3 + x3 * vc_e.z * x3 - (x1 * wy - x2 * wx) * x3,
+        x3 * (vx - vz * x1) + x2 * (x1 * wx + wz) - (x1 * x1 + 1.0) * wy,
+        x3 * (vy - vz * x2) + (x2 * x2 + 1.0) * wx - x1 * (x2 * wy + wz),
+        x3 * (x2 * wx - x1 * wy - vz * x3),
     ]
 }
 
@@ -158,14 +146,25 @@ impl TargetProcess {
     pub fn new(motion: &CameraMotion, dt_s: f64) -> Self {
         let substeps = ((dt_s / MAX_SUBSTEP_S).ceil() as usize).clamp(1, MAX_SUBSTEPS);
         let h_s = dt_s / substeps as f64;
-        let mut R_en = [Matrix3::identity(); 2 * MAX_SUBSTEPS + 1];
-        let mut vc_e = [Vector3::zeros(); 2 * MAX_SUBSTEPS + 1];
+        let mut p = Self {
+            substeps,
+            h_s,
+            w_e: motion.w_e_radps,
+            R_en: [Matrix3::identity(); 2 * MAX_SUBSTEPS + 1],
+            vc_e: [Vector3::zeros(); 2 * MAX_SUBSTEPS + 1],
+        };
+        // R_ne(k h/2) = R_ne0 exp([w]× h/2)^k: one exponential, then products.
+        let half_step = Rotation3::new(motion.w_e_radps * (0.5 * h_s));
+        let mut R_ne = motion.R_ne0;
         for k in 0..=2 * substeps {
-            let R = motion.R_ne_at(0.5 * h_s * k as f64).inverse();
-            R_en[k] = *R.matrix();
-            vc_e[k] = R * motion.v_c_ned_mps;
+            if k > 0 {
+                R_ne *= half_step;
+            }
+            let R = R_ne.inverse();
+            p.R_en[k] = *R.matrix();
+            p.vc_e[k] = R * motion.v_c_ned_mps;
         }
-        Self { substeps, h_s, w_e: motion.w_e_radps, R_en, vc_e }
+        p
     }
 }
 
