@@ -417,13 +417,14 @@ fn mirror_lower<const R: usize>(lower: [[f64; R]; R]) -> SMatrix<f64, R, R> {
     m
 }
 
-/// `w Σ_k S_k D_kᵀ` for a lower-triangular `S` (column `k` is zero above row `k`).
+/// `w Σ_k S_k D_kᵀ` (full-length columns: the zeros above the diagonal of a lower-triangular
+/// `S` cost less than loops of varying length).
 fn lower_times_pairs<const N: usize, const M: usize>(S: &SMatrix<f64, N, N>, w: f64, D: &[[f64; M]; N]) -> SMatrix<f64, N, M> {
     let mut out = [[0.0; N]; M];
-    for (k, (sk, dk)) in S.as_slice().chunks_exact(N).zip(D).enumerate() {
+    for (sk, dk) in S.as_slice().chunks_exact(N).zip(D) {
         for (col, dj) in out.iter_mut().zip(dk) {
             let s = w * dj;
-            for (o, si) in col[k..].iter_mut().zip(&sk[k..]) {
+            for (o, si) in col.iter_mut().zip(sk) {
                 *o += s * si;
             }
         }
