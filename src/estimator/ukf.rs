@@ -269,7 +269,12 @@ impl<const N: usize, const L: usize> Ukf<N, L> {
     }
 
     fn sigma_root(&self, b: &Belief<N>) -> Result<SigmaRoot<N>, UkfError> {
-        let (S, jittered) = cholesky_lower(&(b.P * self.scale))?;
+        let scaled = b.P * self.scale;
+        let mut w = scaled.data.0;
+        if factor_in_place(&mut w) {
+            return Ok(SigmaRoot { x: b.x, S: SMatrix::from(w), jittered: false });
+        }
+        let (S, jittered) = cholesky_lower(&scaled)?;
         Ok(SigmaRoot { x: b.x, S, jittered })
     }
 
@@ -375,8 +380,11 @@ impl<const N: usize, const L: usize> Ukf<N, L> {
         let l = cholesky(&S).ok_or(UkfError::InnovationNotPositiveDefinite)?;
         // With S = L Lᵀ and B = L⁻¹ Pxzᵀ: K = Pxz S⁻¹ = (L⁻ᵀ B)ᵀ and K S Kᵀ = Bᵀ B. The
         // solves run on rows: the rows of Pxzᵀ are Pxz's columns, those of Kᵀ K's.
-        let B = forward_rows(&l, mp.Pxz.data.0);
-        let K = SMatrix::<f64, N, M>::from(back_rows(&l, B));
+        let mut B = mp.Pxz.data.0;
+        forward_rows(&l, &mut B);
+        let mut Kt = B;
+        back_rows(&l, &mut Kt);
+        let K = SMatrix::<f64, N, M>::from(Kt);
         let nu = z - mp.z;
         let e = forward_solve(&l, &nu);
         let nis = e.dot(&e);
@@ -455,40 +463,46 @@ pub fn symmetric<const D: usize>(a: &SMatrix<f64, D, D>) -> SMatrix<f64, D, D> {
 /// Lower Cholesky factor `L` (`L Lᵀ = A`) of a symmetric matrix, from its lower triangle;
 /// `None` unless it is numerically positive definite (a NaN fails too). Written out for
 /// these small static sizes (nalgebra's generic factorisation and solves cost several
-/// times more here). Computed as `A = L̃ D L̃ᵀ`, then `L = L̃ √D`: the chain from one pivot
-/// to the next is a reciprocal and two products, with no square root in it (the small
-/// factorisations here are latency-bound).
+/// times more here).
 pub fn cholesky<const D: usize>(a: &SMatrix<f64, D, D>) -> Option<SMatrix<f64, D, D>> {
-    // Column-major like SMatrix: c[j][i] = (i, j). c = L̃ D (unscaled column), u = L̃.
-    let mut c = [[0.0f64; D]; D];
-    let mut u = [[0.0f64; D]; D];
+    let mut w = a.data.0;
+    factor_in_place(&mut w).then(|| SMatrix::from(w))
+}
+
+/// The Cholesky factorisation in place: `w` (column-major, `w[j][i]` is entry `(i, j)`)
+/// holds `A`'s lower triangle on entry and `L` on return, upper triangle zeroed; `false`
+/// (and `w` garbage) unless `A` is numerically positive definite. Computed as
+/// `A = L̃ D L̃ᵀ`, then `L = L̃ √D`: the chain from one pivot to the next is a reciprocal
+/// and two products, with no square root in it (these small factorisations are
+/// latency-bound). The lower triangle holds `L̃ D` while it runs, the upper one `L̃ᵀ`.
+#[inline(always)]
+fn factor_in_place<const D: usize>(w: &mut [[f64; D]; D]) -> bool {
     for j in 0..D {
-        let (u_done, u_rest) = u.split_at_mut(j);
         for i in j..D {
-            let mut s = a[(i, j)];
-            for (uk, ck) in u_done.iter().zip(&c[..j]) {
-                s -= uk[i] * ck[j];
+            let mut s = w[j][i];
+            for k in 0..j {
+                s -= w[i][k] * w[k][j];
             }
-            c[j][i] = s;
+            w[j][i] = s;
         }
-        let d = c[j][j];
+        let d = w[j][j];
         if !(d > 0.0) {
-            return None;
+            return false;
         }
         let inv = 1.0 / d;
-        for (ui, ci) in u_rest[0][j..].iter_mut().zip(&c[j][j..]) {
-            *ui = ci * inv;
+        for i in j + 1..D {
+            w[i][j] = w[j][i] * inv;
         }
     }
-    let mut l = [[0.0f64; D]; D];
     for j in 0..D {
-        let r = c[j][j].sqrt();
-        for (li, ui) in l[j][j + 1..].iter_mut().zip(&u[j][j + 1..]) {
-            *li = ui * r;
+        let r = w[j][j].sqrt();
+        w[j][j] = r;
+        for i in j + 1..D {
+            w[j][i] = w[i][j] * r;
+            w[i][j] = 0.0;
         }
-        l[j][j] = r;
     }
-    Some(SMatrix::from(l))
+    true
 }
 
 /// Solves `L Lᵀ X = B` by forward and back substitution, `L` from `cholesky`.
@@ -498,17 +512,21 @@ pub fn cholesky_solve<const D: usize, const K: usize>(l: &SMatrix<f64, D, D>, b:
 
 /// Solves `L X = B` (forward substitution), `L` lower triangular.
 pub fn forward_solve<const D: usize, const K: usize>(l: &SMatrix<f64, D, D>, b: &SMatrix<f64, D, K>) -> SMatrix<f64, D, K> {
-    SMatrix::<f64, K, D>::from(forward_rows(l, b.transpose().data.0)).transpose()
+    let mut rows = b.transpose().data.0;
+    forward_rows(l, &mut rows);
+    SMatrix::<f64, K, D>::from(rows).transpose()
 }
 
 /// Solves `Lᵀ X = B` (back substitution), `L` lower triangular.
 pub fn back_solve<const D: usize, const K: usize>(l: &SMatrix<f64, D, D>, b: &SMatrix<f64, D, K>) -> SMatrix<f64, D, K> {
-    SMatrix::<f64, K, D>::from(back_rows(l, b.transpose().data.0)).transpose()
+    let mut rows = b.transpose().data.0;
+    back_rows(l, &mut rows);
+    SMatrix::<f64, K, D>::from(rows).transpose()
 }
 
 /// `L X = B` with `B` and `X` as rows (`rows[i]` is row `i`): each step is AXPYs across all
 /// right-hand sides at once.
-fn forward_rows<const D: usize, const K: usize>(l: &SMatrix<f64, D, D>, mut rows: [[f64; K]; D]) -> [[f64; K]; D] {
+fn forward_rows<const D: usize, const K: usize>(l: &SMatrix<f64, D, D>, rows: &mut [[f64; K]; D]) {
     for i in 0..D {
         let (done, rest) = rows.split_at_mut(i);
         let row = &mut rest[0];
@@ -523,11 +541,10 @@ fn forward_rows<const D: usize, const K: usize>(l: &SMatrix<f64, D, D>, mut rows
             *r *= inv;
         }
     }
-    rows
 }
 
 /// `Lᵀ X = B` with `B` and `X` as rows.
-fn back_rows<const D: usize, const K: usize>(l: &SMatrix<f64, D, D>, mut rows: [[f64; K]; D]) -> [[f64; K]; D] {
+fn back_rows<const D: usize, const K: usize>(l: &SMatrix<f64, D, D>, rows: &mut [[f64; K]; D]) {
     for i in (0..D).rev() {
         let (head, done) = rows.split_at_mut(i + 1);
         let row = &mut head[i];
@@ -542,7 +559,6 @@ fn back_rows<const D: usize, const K: usize>(l: &SMatrix<f64, D, D>, mut rows: [
             *r *= inv;
         }
     }
-    rows
 }
 
 /// Lower Cholesky factor of a symmetric matrix, with a jitter fallback: returns the factor
