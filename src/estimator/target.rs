@@ -72,7 +72,7 @@ macro_rules! lanes_op {
             #[inline(always)]
             fn $f(mut self, o: Self) -> Self {
                 for (a, b) in self.0.iter_mut().zip(o.0) {
-                    *a = *a $op b;
+                    *a $op b;
                 }
                 self
             }
@@ -82,16 +82,16 @@ macro_rules! lanes_op {
             #[inline(always)]
             fn $f(mut self, o: f64) -> Self {
                 for a in self.0.iter_mut() {
-                    *a = *a $op o;
+                    *a $op o;
                 }
                 self
             }
         }
     };
 }
-lanes_op!(Add, add, +);
-lanes_op!(Sub, sub, -);
-lanes_op!(Mul, mul, *);
+lanes_op!(Add, add, +=);
+lanes_op!(Sub, sub, -=);
+lanes_op!(Mul, mul, *=);
 
 impl<const C: usize> Real for Lanes<C> {}
 

@@ -476,6 +476,7 @@ pub fn cholesky<const D: usize>(a: &SMatrix<f64, D, D>) -> Option<SMatrix<f64, D
 /// and two products, with no square root in it (these small factorisations are
 /// latency-bound). The lower triangle holds `L̃ D` while it runs, the upper one `L̃ᵀ`.
 #[inline(always)]
+#[allow(clippy::needless_range_loop)] // entries are read across the diagonal: (i, k) and (k, j)
 fn factor_in_place<const D: usize>(w: &mut [[f64; D]; D]) -> bool {
     for j in 0..D {
         for i in j..D {
