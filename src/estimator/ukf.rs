@@ -14,7 +14,16 @@
 //! - Predict: propagate, mean and spread `S_pred = Σ Wc (ξ − x̄)(ξ − x̄)ᵀ`, then `P⁻ = S_pred + Q`.
 //! - Update: sigma points are REDRAWN from `(x⁻, P⁻)` (filterpy does this after predict), so
 //!   the predicted measurement sees Q. `K = Pxz S⁻¹` through a Cholesky solve, no inverse;
-//!   `P⁺ = P⁻ − K Pxzᵀ`, symmetrised.
+//!   `P⁺ = P⁻ − Bᵀ B` with `B = L⁻¹ Pxzᵀ` (`= K S Kᵀ`), symmetric by construction.
+//!
+//! How it is computed (the same transform as filterpy's to rounding, ~1e-13 in the golden
+//! test; see `moments`): the sigma points come in pairs `x ± S_k`, so the mean and spread
+//! are taken from the pair differences and curvatures, with half the outer products and
+//! only their lower triangles. A model may declare rows (process) or states (measurement)
+//! that are affine: the transform of an affine map is exact, so their moments come in
+//! closed form from the Cholesky columns, and a measurement model is evaluated only at the
+//! `2K + 1` points that move its `K` nonlinear states. Process models may propagate many
+//! points at once (`propagate_columns`), for SIMD across them.
 //!
 //! References: E. Wan, R. van der Merwe, "The unscented Kalman filter for nonlinear
 //! estimation" (2000); filterpy 2.0.0 `kalman/UKF.py`, `kalman/sigma_points.py`.
