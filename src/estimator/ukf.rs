@@ -277,13 +277,16 @@ impl<const N: usize, const L: usize> Ukf<N, L> {
         Ok((root.points(), root.jittered))
     }
 
+    #[inline(always)]
     fn sigma_root(&self, b: &Belief<N>) -> Result<SigmaRoot<N>, UkfError> {
-        let scaled = b.P * self.scale;
-        let mut w = scaled.data.0;
+        let mut w = b.P.data.0;
+        for v in w.as_flattened_mut() {
+            *v *= self.scale;
+        }
         if factor_in_place(&mut w) {
             return Ok(SigmaRoot { x: b.x, S: SMatrix::from(w), jittered: false });
         }
-        let (S, jittered) = cholesky_lower(&scaled)?;
+        let (S, jittered) = cholesky_lower(&(b.P * self.scale))?;
         Ok(SigmaRoot { x: b.x, S, jittered })
     }
 
