@@ -14,7 +14,16 @@
 //! - Predict: propagate, mean and spread `S_pred = Σ Wc (ξ − x̄)(ξ − x̄)ᵀ`, then `P⁻ = S_pred + Q`.
 //! - Update: sigma points are REDRAWN from `(x⁻, P⁻)` (filterpy does this after predict), so
 //!   the predicted measurement sees Q. `K = Pxz S⁻¹` through a Cholesky solve, no inverse;
-//!   `P⁺ = P⁻ − K Pxzᵀ`, symmetrised.
+//!   `P⁺ = P⁻ − Bᵀ B` with `B = L⁻¹ Pxzᵀ` (`= K S Kᵀ`), symmetric by construction.
+//!
+//! How it is computed (the same transform as filterpy's to rounding, ~1e-13 in the golden
+//! test; see `moments`): the sigma points come in pairs `x ± S_k`, so the mean and spread
+//! are taken from the pair differences and curvatures, with half the outer products and
+//! only their lower triangles. A model may declare rows (process) or states (measurement)
+//! that are affine: the transform of an affine map is exact, so their moments come in
+//! closed form from the Cholesky columns, and a measurement model is evaluated only at the
+//! `2K + 1` points that move its `K` nonlinear states. Process models may propagate many
+//! points at once (`propagate_columns`), for SIMD across them.
 //!
 //! References: E. Wan, R. van der Merwe, "The unscented Kalman filter for nonlinear
 //! estimation" (2000); filterpy 2.0.0 `kalman/UKF.py`, `kalman/sigma_points.py`.
@@ -50,6 +59,15 @@ pub trait ProcessModel<const N: usize> {
     /// `propagate`, which is exact for affine rows; a model overrides it for speed.
     fn linear(&self, dx: &SVector<f64, N>) -> SVector<f64, N> {
         self.propagate(dx) - self.propagate(&SVector::zeros())
+    }
+    /// `propagate` at every column of `xs`; a model overrides it to evaluate many states
+    /// at once (SIMD across them).
+    fn propagate_columns<const C: usize>(&self, xs: &SMatrix<f64, N, C>) -> SMatrix<f64, N, C> {
+        let mut out = *xs;
+        for (mut o, x) in out.column_iter_mut().zip(xs.column_iter()) {
+            o.copy_from(&self.propagate(&x.into_owned()));
+        }
+        out
     }
 }
 
@@ -157,6 +175,20 @@ impl<const N: usize> SigmaRoot<N> {
         SVector::from_column_slice(&self.S.as_slice()[k * N..(k + 1) * N])
     }
 
+    /// All sigma points as columns: `x`, then `x + S_k`, then `x − S_k` (`L = 2N + 1`).
+    fn points<const L: usize>(&self) -> SMatrix<f64, N, L> {
+        let mut p = [[0.0; N]; L];
+        let x = self.x.as_slice();
+        p[0].copy_from_slice(x);
+        for (k, sk) in self.S.as_slice().chunks_exact(N).enumerate() {
+            for (i, (xi, si)) in x.iter().zip(sk).enumerate() {
+                p[1 + k][i] = xi + si;
+                p[1 + N + k][i] = xi - si;
+            }
+        }
+        SMatrix::from(p)
+    }
+
     /// The sigma point `x + S_k` (`sign` 1) or `x − S_k` (`sign` −1).
     fn point(&self, k: usize, sign: f64) -> SVector<f64, N> {
         let mut p = self.x;
@@ -169,24 +201,23 @@ impl<const N: usize> SigmaRoot<N> {
 
 /// A function's values at the sigma points, grouped by pairs: the centre value `y0` and, per
 /// column `k` of the square root, the difference `D_k = y(x + S_k) − y(x − S_k)` and the
-/// curvature `A_k = y(x + S_k) + y(x − S_k) − 2 y0`. `A` is zero in the columns from `a_cols`
-/// on and in the rows from `a_rows` on (where the function is affine).
+/// curvature `A_k = y(x + S_k) + y(x − S_k) − 2 y0`. Where the function is affine, `A` is
+/// zero: in the columns from `a_cols` on or in the rows from `a_rows` on (the bounds are
+/// arguments, not fields, so that they stay compile-time constants where they are).
 struct Pairs<const R: usize, const N: usize> {
     y0: [f64; R],
     D: [[f64; R]; N],
     A: [[f64; R]; N],
-    a_cols: usize,
-    a_rows: usize,
 }
 
 impl<const R: usize, const N: usize> Pairs<R, N> {
-    fn new(y0: [f64; R], a_cols: usize, a_rows: usize) -> Self {
-        Self { y0, D: [[0.0; R]; N], A: [[0.0; R]; N], a_cols: a_cols.min(N), a_rows: a_rows.min(R) }
+    fn new(y0: [f64; R]) -> Self {
+        Self { y0, D: [[0.0; R]; N], A: [[0.0; R]; N] }
     }
 
     /// Stores the pair `(y(x + S_k), y(x − S_k))` of column `k`, rows `..rows`.
     #[inline(always)]
-    fn set(&mut self, k: usize, plus: &SVector<f64, R>, minus: &SVector<f64, R>, rows: usize) {
+    fn set(&mut self, k: usize, plus: &[f64], minus: &[f64], rows: usize) {
         for i in 0..rows {
             self.D[k][i] = plus[i] - minus[i];
             self.A[k][i] = (plus[i] - self.y0[i]) + (minus[i] - self.y0[i]);
@@ -243,15 +274,18 @@ impl<const N: usize, const L: usize> Ukf<N, L> {
     /// whether jitter was needed.
     pub fn sigma_points(&self, b: &Belief<N>) -> Result<(SMatrix<f64, N, L>, bool), UkfError> {
         let root = self.sigma_root(b)?;
-        let points = SMatrix::<f64, N, L>::from_fn(|i, j| match j {
-            0 => root.x[i],
-            j if j <= N => root.point(j - 1, 1.0)[i],
-            j => root.point(j - N - 1, -1.0)[i],
-        });
-        Ok((points, root.jittered))
+        Ok((root.points(), root.jittered))
     }
 
+    #[inline(always)]
     fn sigma_root(&self, b: &Belief<N>) -> Result<SigmaRoot<N>, UkfError> {
+        let mut w = b.P.data.0;
+        for v in w.as_flattened_mut() {
+            *v *= self.scale;
+        }
+        if factor_in_place(&mut w) {
+            return Ok(SigmaRoot { x: b.x, S: SMatrix::from(w), jittered: false });
+        }
         let (S, jittered) = cholesky_lower(&(b.P * self.scale))?;
         Ok(SigmaRoot { x: b.x, S, jittered })
     }
@@ -260,12 +294,13 @@ impl<const N: usize, const L: usize> Ukf<N, L> {
     pub fn predict<F: ProcessModel<N>>(&self, prior: &Belief<N>, f: &F, Q: &SMatrix<f64, N, N>) -> Result<Prediction<N>, UkfError> {
         let root = self.sigma_root(prior)?;
         let nonlinear = F::AFFINE_FROM.min(N);
-        let y0 = f.propagate(&root.x);
+        let ys = f.propagate_columns(&root.points::<L>());
+        let y = |j: usize| &ys.as_slice()[j * N..(j + 1) * N];
         // Every pair has a curvature in the nonlinear rows; the affine rows have none and
         // their difference is 2 F S_k.
-        let mut pairs = Pairs::<N, N>::new(y0.into(), N, nonlinear);
+        let mut pairs = Pairs::<N, N>::new(ys.column(0).into_owned().into());
         for k in 0..N {
-            pairs.set(k, &f.propagate(&root.point(k, 1.0)), &f.propagate(&root.point(k, -1.0)), nonlinear);
+            pairs.set(k, y(1 + k), y(1 + N + k), nonlinear);
             if nonlinear < N {
                 let g = f.linear(&root.column(k));
                 for i in nonlinear..N {
@@ -276,7 +311,7 @@ impl<const N: usize, const L: usize> Ukf<N, L> {
         if !pairs.is_finite() {
             return Err(UkfError::NonFinite);
         }
-        let (x, spread) = self.moments(&pairs);
+        let (x, spread) = self.moments(&pairs, N, nonlinear);
         Ok(Prediction { belief: Belief { x, P: spread + Q }, spread, jittered: root.jittered })
     }
 
@@ -288,10 +323,10 @@ impl<const N: usize, const L: usize> Ukf<N, L> {
     ) -> Result<MeasurementPrediction<N, M>, UkfError> {
         let root = self.sigma_root(predicted)?;
         let nonlinear = H::AFFINE_FROM.min(N);
-        let mut pairs = Pairs::<M, N>::new(h.measure(&root.x).into(), nonlinear, M);
+        let mut pairs = Pairs::<M, N>::new(h.measure(&root.x).into());
         for k in 0..N {
             if k < nonlinear {
-                pairs.set(k, &h.measure(&root.point(k, 1.0)), &h.measure(&root.point(k, -1.0)), M);
+                pairs.set(k, h.measure(&root.point(k, 1.0)).as_slice(), h.measure(&root.point(k, -1.0)).as_slice(), M);
             } else {
                 // S_k is zero in the nonlinear states: h(x ± S_k) = h(x) ± H S_k.
                 let g = h.linear(&root.column(k));
@@ -303,7 +338,7 @@ impl<const N: usize, const L: usize> Ukf<N, L> {
         if !pairs.is_finite() {
             return Err(UkfError::NonFinite);
         }
-        let (z, Pzz) = self.moments(&pairs);
+        let (z, Pzz) = self.moments(&pairs, nonlinear, M);
         // The state deviations are 0 and ±S_k, with equal weights W: Pxz = W Σ_k S_k D_kᵀ.
         let Pxz = lower_times_pairs(&root.S, self.wc[1], &pairs.D);
         Ok(MeasurementPrediction { z, Pzz, Pxz, jittered: root.jittered })
@@ -316,9 +351,9 @@ impl<const N: usize, const L: usize> Ukf<N, L> {
     /// `spread = Wc_0 c cᵀ + 2W Σ_k m_k m_kᵀ + (W/2) Σ_k D_k D_kᵀ`. Exactly the unscented
     /// transform, with half the outer products (and only their lower triangles).
     #[inline(always)]
-    fn moments<const R: usize>(&self, p: &Pairs<R, N>) -> (SVector<f64, R>, SMatrix<f64, R, R>) {
+    fn moments<const R: usize>(&self, p: &Pairs<R, N>, cols: usize, rows: usize) -> (SVector<f64, R>, SMatrix<f64, R, R>) {
         let w = self.wc[1];
-        let (rows, cols) = (p.a_rows, p.a_cols);
+        let (cols, rows) = (cols.min(N), rows.min(R));
         let mut c = [0.0; R];
         for a in &p.A[..cols] {
             for (ci, ai) in c[..rows].iter_mut().zip(a) {
@@ -355,17 +390,20 @@ impl<const N: usize, const L: usize> Ukf<N, L> {
     ) -> Result<Correction<N, M>, UkfError> {
         let S = mp.Pzz + R;
         let l = cholesky(&S).ok_or(UkfError::InnovationNotPositiveDefinite)?;
-        // With S = L Lᵀ and B = L⁻¹ Pxzᵀ: K = Pxz S⁻¹ = (L⁻ᵀ B)ᵀ and K S Kᵀ = Bᵀ B.
-        let B = forward_solve(&l, &mp.Pxz.transpose());
-        let K = back_solve(&l, &B).transpose();
+        // With S = L Lᵀ and B = L⁻¹ Pxzᵀ: K = Pxz S⁻¹ = (L⁻ᵀ B)ᵀ and K S Kᵀ = Bᵀ B. The
+        // solves run on rows: the rows of Pxzᵀ are Pxz's columns, those of Kᵀ K's.
+        let mut B = mp.Pxz.data.0;
+        forward_rows(&l, &mut B);
+        let mut Kt = B;
+        back_rows(&l, &mut Kt);
+        let K = SMatrix::<f64, N, M>::from(Kt);
         let nu = z - mp.z;
         let e = forward_solve(&l, &nu);
         let nis = e.dot(&e);
         let x = predicted.x + K * nu;
-        // P⁺ = P⁻ − Bᵀ B, as rank-one updates by the rows of B (the columns of Bᵀ), in
-        // the lower triangle.
+        // P⁺ = P⁻ − Bᵀ B, as rank-one updates by the rows of B, in the lower triangle.
         let mut P = predicted.P.data.0;
-        for r in &B.transpose().data.0 {
+        for r in &B {
             add_outer_lower(&mut P, -1.0, r, N);
         }
         let belief = Belief { x, P: mirror_lower(P) };
@@ -399,13 +437,14 @@ fn mirror_lower<const R: usize>(lower: [[f64; R]; R]) -> SMatrix<f64, R, R> {
     m
 }
 
-/// `w Σ_k S_k D_kᵀ` for a lower-triangular `S` (column `k` is zero above row `k`).
+/// `w Σ_k S_k D_kᵀ` (full-length columns: the zeros above the diagonal of a lower-triangular
+/// `S` cost less than loops of varying length).
 fn lower_times_pairs<const N: usize, const M: usize>(S: &SMatrix<f64, N, N>, w: f64, D: &[[f64; M]; N]) -> SMatrix<f64, N, M> {
     let mut out = [[0.0; N]; M];
-    for (k, (sk, dk)) in S.as_slice().chunks_exact(N).zip(D).enumerate() {
+    for (sk, dk) in S.as_slice().chunks_exact(N).zip(D) {
         for (col, dj) in out.iter_mut().zip(dk) {
             let s = w * dj;
-            for (o, si) in col[k..].iter_mut().zip(&sk[k..]) {
+            for (o, si) in col.iter_mut().zip(sk) {
                 *o += s * si;
             }
         }
@@ -438,27 +477,45 @@ pub fn symmetric<const D: usize>(a: &SMatrix<f64, D, D>) -> SMatrix<f64, D, D> {
 /// these small static sizes (nalgebra's generic factorisation and solves cost several
 /// times more here).
 pub fn cholesky<const D: usize>(a: &SMatrix<f64, D, D>) -> Option<SMatrix<f64, D, D>> {
-    // cols[j][i] = L(i, j): column-major, like SMatrix.
-    let mut cols = [[0.0f64; D]; D];
+    let mut w = a.data.0;
+    factor_in_place(&mut w).then(|| SMatrix::from(w))
+}
+
+/// The Cholesky factorisation in place: `w` (column-major, `w[j][i]` is entry `(i, j)`)
+/// holds `A`'s lower triangle on entry and `L` on return, upper triangle zeroed; `false`
+/// (and `w` garbage) unless `A` is numerically positive definite. Computed as
+/// `A = L̃ D L̃ᵀ`, then `L = L̃ √D`: the chain from one pivot to the next is a reciprocal
+/// and two products, with no square root in it (these small factorisations are
+/// latency-bound). The lower triangle holds `L̃ D` while it runs, the upper one `L̃ᵀ`.
+#[inline(always)]
+#[allow(clippy::needless_range_loop)] // entries are read across the diagonal: (i, k) and (k, j)
+fn factor_in_place<const D: usize>(w: &mut [[f64; D]; D]) -> bool {
     for j in 0..D {
-        let mut d = a[(j, j)];
-        for c in &cols[..j] {
-            d -= c[j] * c[j];
-        }
-        if !(d > 0.0) {
-            return None;
-        }
-        let ljj = d.sqrt();
-        cols[j][j] = ljj;
-        for i in j + 1..D {
-            let mut s = a[(i, j)];
-            for c in &cols[..j] {
-                s -= c[i] * c[j];
+        for i in j..D {
+            let mut s = w[j][i];
+            for k in 0..j {
+                s -= w[i][k] * w[k][j];
             }
-            cols[j][i] = s / ljj;
+            w[j][i] = s;
+        }
+        let d = w[j][j];
+        if !(d > 0.0) {
+            return false;
+        }
+        let inv = 1.0 / d;
+        for i in j + 1..D {
+            w[i][j] = w[j][i] * inv;
         }
     }
-    Some(SMatrix::from(cols))
+    for j in 0..D {
+        let r = w[j][j].sqrt();
+        w[j][j] = r;
+        for i in j + 1..D {
+            w[j][i] = w[i][j] * r;
+            w[i][j] = 0.0;
+        }
+    }
+    true
 }
 
 /// Solves `L Lᵀ X = B` by forward and back substitution, `L` from `cholesky`.
@@ -468,32 +525,53 @@ pub fn cholesky_solve<const D: usize, const K: usize>(l: &SMatrix<f64, D, D>, b:
 
 /// Solves `L X = B` (forward substitution), `L` lower triangular.
 pub fn forward_solve<const D: usize, const K: usize>(l: &SMatrix<f64, D, D>, b: &SMatrix<f64, D, K>) -> SMatrix<f64, D, K> {
-    let mut x = *b;
-    for col in x.as_mut_slice().chunks_exact_mut(D) {
-        for i in 0..D {
-            let mut s = col[i];
-            for k in 0..i {
-                s -= l[(i, k)] * col[k];
-            }
-            col[i] = s / l[(i, i)];
-        }
-    }
-    x
+    let mut rows = b.transpose().data.0;
+    forward_rows(l, &mut rows);
+    SMatrix::<f64, K, D>::from(rows).transpose()
 }
 
 /// Solves `Lᵀ X = B` (back substitution), `L` lower triangular.
 pub fn back_solve<const D: usize, const K: usize>(l: &SMatrix<f64, D, D>, b: &SMatrix<f64, D, K>) -> SMatrix<f64, D, K> {
-    let mut x = *b;
-    for col in x.as_mut_slice().chunks_exact_mut(D) {
-        for i in (0..D).rev() {
-            let mut s = col[i];
-            for k in i + 1..D {
-                s -= l[(k, i)] * col[k];
+    let mut rows = b.transpose().data.0;
+    back_rows(l, &mut rows);
+    SMatrix::<f64, K, D>::from(rows).transpose()
+}
+
+/// `L X = B` with `B` and `X` as rows (`rows[i]` is row `i`): each step is AXPYs across all
+/// right-hand sides at once.
+fn forward_rows<const D: usize, const K: usize>(l: &SMatrix<f64, D, D>, rows: &mut [[f64; K]; D]) {
+    for i in 0..D {
+        let (done, rest) = rows.split_at_mut(i);
+        let row = &mut rest[0];
+        for (k, xk) in done.iter().enumerate() {
+            let lik = l[(i, k)];
+            for (r, x) in row.iter_mut().zip(xk) {
+                *r -= lik * x;
             }
-            col[i] = s / l[(i, i)];
+        }
+        let inv = 1.0 / l[(i, i)];
+        for r in row.iter_mut() {
+            *r *= inv;
         }
     }
-    x
+}
+
+/// `Lᵀ X = B` with `B` and `X` as rows.
+fn back_rows<const D: usize, const K: usize>(l: &SMatrix<f64, D, D>, rows: &mut [[f64; K]; D]) {
+    for i in (0..D).rev() {
+        let (head, done) = rows.split_at_mut(i + 1);
+        let row = &mut head[i];
+        for (k, xk) in done.iter().enumerate() {
+            let lki = l[(i + 1 + k, i)];
+            for (r, x) in row.iter_mut().zip(xk) {
+                *r -= lki * x;
+            }
+        }
+        let inv = 1.0 / l[(i, i)];
+        for r in row.iter_mut() {
+            *r *= inv;
+        }
+    }
 }
 
 /// Lower Cholesky factor of a symmetric matrix, with a jitter fallback: returns the factor
