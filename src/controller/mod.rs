@@ -25,6 +25,7 @@
 use nalgebra::Vector3;
 
 pub mod angle;
+pub mod body_rate;
 pub mod config;
 pub mod envelope;
 pub mod ibvs;
