@@ -16,6 +16,7 @@ pub mod config;
 pub mod controller;
 pub mod detection;
 pub mod estimator;
+pub mod fake_detector;
 pub mod geometry;
 pub mod link;
 pub mod runtime;
