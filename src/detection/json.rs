@@ -182,7 +182,8 @@ impl Validator {
         let mut boxes = Vec::with_capacity(list.len());
         for item in list {
             match self.candidate(item) {
-                Ok(c) => boxes.push(c),
+                Ok(c) if self.wanted_class(&c) => boxes.push(c),
+                Ok(_) => self.counters.boxes_other_class += 1,
                 Err(r) => self.drop_box(r, now_unix_s),
             }
         }
@@ -198,6 +199,11 @@ impl Validator {
             self.counters.frames_receipt_time += 1;
         }
         Frame { t_capture_unix_s: t_capture, t_receipt_unix_s: now_s, time_source: source, boxes }
+    }
+
+    fn wanted_class(&self, c: &Candidate) -> bool {
+        let classes = &self.cfg.classes;
+        classes.is_empty() || c.class.as_ref().is_some_and(|k| classes.iter().any(|w| w == k))
     }
 
     fn check_size(&self, obj: &Map<String, Value>) -> Result<(), DropReason> {
@@ -373,6 +379,18 @@ mod tests {
     }
 
     #[test]
+    fn boxes_of_other_classes_are_removed_and_counted() {
+        let cfg = DetectionConfig { classes: vec!["car".into()], ..Default::default() };
+        let mut v = Validator::new(cfg, &Intrinsics::default());
+        let boxes = [GOOD, r#"{"x0": 1, "y0": 1, "x1": 9, "y1": 9, "class": "person"}"#, r#"{"x0": 1, "y0": 1, "x1": 9, "y1": 9}"#].join(",");
+        let f = v.datagram(&dgram(NOW, &boxes), NOW).unwrap();
+        assert_eq!(f.boxes.len(), 1);
+        assert_eq!(f.boxes[0].class.as_deref(), Some("car"));
+        assert_eq!(v.counters().boxes_other_class, 2);
+        assert_eq!(v.counters().total_boxes_dropped(), 0, "not a validity problem");
+    }
+
+    #[test]
     fn quoting_leaves_strings_alone() {
         assert_eq!(quote_non_finite(r#"{"a": "NaN and \"Infinity\"", "b": NaN}"#).unwrap(),
             r#"{"a": "NaN and \"Infinity\"", "b": "NaN"}"#);
@@ -386,7 +404,7 @@ mod tests {
         let mut v = validator();
         let b = r#"{"x0": 100.123456789, "y0": 120.0, "x1": 420.0, "y1": 230.0}"#;
         let f = v.datagram(&dgram(NOW - 0.0123456789, b), NOW).unwrap();
-        assert_eq!(f.boxes[0].bbox.x0, 100.123456789f32 as f64);
+        assert_eq!(f.boxes[0].bbox.x0, 100.123_456_789_f64 as f32 as f64);
         // A whole number of microseconds (serde_json's float parsing may be 1 ulp off, so
         // compare within a microsecond), which a record's u64 µs reproduces bit for bit.
         let us = (f.t_capture_unix_s * 1e6).round();
