@@ -23,7 +23,7 @@ pub const MAX_SUBSTEP_S: f64 = 0.05;
 /// Upper bound on sub-steps (the rotations are precomputed into a fixed array). Intervals
 /// longer than `MAX_SUBSTEPS × MAX_SUBSTEP_S` use longer sub-steps (the estimator's
 /// `max_dt_s` keeps them out in practice).
-pub const MAX_SUBSTEPS: usize = 16;
+pub const MAX_SUBSTEPS: usize = 10;
 
 /// The camera's motion over one predict interval.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -43,27 +43,36 @@ impl CameraMotion {
     }
 }
 
-/// Time derivative of the state (paper eq. `dynamic`; DESIGN.md "Estimator"), with the
-/// target and camera velocities already in `e` axes.
-pub fn state_derivative(x: &StateVector, vq_e: &Vector3<f64>, vc_e: &Vector3<f64>, w_e: &Vector3<f64>) -> StateVector {
-    let (x1, x2, x3) = (x[X1], x[X2], x[X3]);
+/// Time derivative of the image features `[x1, x2, x3]` (paper eq. `dynamic`, DESIGN.md
+/// "Estimator"), with the target and camera velocities in `e` axes.
+pub fn feature_derivative(f: &Vector3<f64>, vq_e: &Vector3<f64>, vc_e: &Vector3<f64>, w_e: &Vector3<f64>) -> Vector3<f64> {
+    let (x1, x2, x3) = (f.x, f.y, f.z);
     let (wx, wy, wz) = (w_e.x, w_e.y, w_e.z);
     let z1 = wz * x2 - wy - wy * x1 * x1 + wx * x1 * x2;
     let z2 = -wz * x1 + wx + wx * x2 * x2 - wy * x1 * x2;
     let e1 = (vc_e.z * x1 - vc_e.x) * x3;
     let e2 = (vc_e.z * x2 - vc_e.y) * x3;
+    Vector3::new(
+        vq_e.x * x3 - vq_e.z * x1 * x3 + z1 + e1,
+        vq_e.y * x3 - vq_e.z * x2 * x3 + z2 + e2,
+        -vq_e.z * x3 * x3 + vc_e.z * x3 * x3 - (wy * x1 - wx * x2) * x3,
+    )
+}
+
+/// Time derivative of the whole state: the features', `r_q' = v_q`, `v_q' = 0`.
+pub fn state_derivative(x: &StateVector, vq_e: &Vector3<f64>, vc_e: &Vector3<f64>, w_e: &Vector3<f64>) -> StateVector {
+    let f = feature_derivative(&x.fixed_rows::<3>(X1).into_owned(), vq_e, vc_e, w_e);
     let mut d = StateVector::zeros();
-    d[X1] = vq_e.x * x3 - vq_e.z * x1 * x3 + z1 + e1;
-    d[X2] = vq_e.y * x3 - vq_e.z * x2 * x3 + z2 + e2;
-    d[X3] = -vq_e.z * x3 * x3 + vc_e.z * x3 * x3 - (wy * x1 - wx * x2) * x3;
-    d[POS] = x[VEL];
-    d[POS + 1] = x[VEL + 1];
-    d[POS + 2] = x[VEL + 2];
+    d.fixed_rows_mut::<3>(X1).copy_from(&f);
+    d.fixed_rows_mut::<3>(POS).copy_from(&x.fixed_rows::<3>(VEL));
     d
 }
 
-/// The process model for one interval: RK4 with the frame's rotation precomputed at every
-/// stage time, so propagating a sigma point costs only the derivative evaluations.
+/// The process model for one interval: RK4 on the features with the frame's rotation
+/// precomputed at every stage time. The target's position and velocity are linear
+/// (`r_q += v_q dt`, which RK4 reproduces exactly), so only the features are integrated
+/// stage by stage, and the target velocity in `e` axes at a stage does not depend on the
+/// stage's state.
 #[derive(Debug, Clone, Copy)]
 pub struct TargetProcess {
     substeps: usize,
@@ -88,25 +97,30 @@ impl TargetProcess {
         }
         Self { substeps, h_s, w_e: motion.w_e_radps, R_en, vc_e }
     }
-
-    fn derivative(&self, stage: usize, x: &StateVector) -> StateVector {
-        let v_q = Vector3::new(x[VEL], x[VEL + 1], x[VEL + 2]);
-        state_derivative(x, &(self.R_en[stage] * v_q), &self.vc_e[stage], &self.w_e)
-    }
 }
 
 impl ProcessModel<N_X> for TargetProcess {
     fn propagate(&self, x0: &StateVector) -> StateVector {
         let h = self.h_s;
-        let mut x = *x0;
+        let v_q = x0.fixed_rows::<3>(VEL).into_owned();
+        let d = |k: usize, f: &Vector3<f64>, vq_e: &Vector3<f64>| feature_derivative(f, vq_e, &self.vc_e[k], &self.w_e);
+        let mut f = x0.fixed_rows::<3>(X1).into_owned();
+        let mut vq_a = self.R_en[0] * v_q;
         for s in 0..self.substeps {
             let (a, m, b) = (2 * s, 2 * s + 1, 2 * s + 2);
-            let k1 = self.derivative(a, &x);
-            let k2 = self.derivative(m, &(x + k1 * (0.5 * h)));
-            let k3 = self.derivative(m, &(x + k2 * (0.5 * h)));
-            let k4 = self.derivative(b, &(x + k3 * h));
-            x += (k1 + (k2 + k3) * 2.0 + k4) * (h / 6.0);
+            let vq_m = self.R_en[m] * v_q;
+            let vq_b = self.R_en[b] * v_q;
+            let k1 = d(a, &f, &vq_a);
+            let k2 = d(m, &(f + k1 * (0.5 * h)), &vq_m);
+            let k3 = d(m, &(f + k2 * (0.5 * h)), &vq_m);
+            let k4 = d(b, &(f + k3 * h), &vq_b);
+            f += (k1 + (k2 + k3) * 2.0 + k4) * (h / 6.0);
+            vq_a = vq_b;
         }
+        let mut x = *x0;
+        x.fixed_rows_mut::<3>(X1).copy_from(&f);
+        let r_q = x0.fixed_rows::<3>(POS) + v_q * (h * self.substeps as f64);
+        x.fixed_rows_mut::<3>(POS).copy_from(&r_q);
         x
     }
 }
@@ -135,18 +149,22 @@ pub struct MeasurementContext {
 }
 
 /// The target's shape as the measurement model sees it at one instant.
+#[allow(clippy::large_enum_variant)] // built once per step on the stack; boxing would allocate
 #[derive(Debug, Clone, Copy)]
 pub enum ShapeGeometry {
     /// A flat side of area `A` (m²) facing the camera.
     Flat { area_m2: f64 },
-    /// The 8 corners of the target box relative to its centre, in `e` axes (m).
-    Box { corners_e_m: [Vector3<f64>; 8] },
+    /// The 8 corners of the target box relative to its centre, in `e` axes (m), and the
+    /// rotation from `e` to the real camera: the model predicts the box the REAL camera's
+    /// detector reports (axis-aligned in its rolled image) and maps it into `e` exactly as
+    /// the measurement is mapped (`geometry::rotate_feature`), so no de-rolling is needed.
+    Box { corners_e_m: [Vector3<f64>; 8], R_ce: Matrix3<f64> },
 }
 
 impl ShapeGeometry {
     /// The geometry of `target` with heading `heading_rad` (NED yaw of the length axis),
-    /// seen from a frame with rotation `R_ne`.
-    pub fn new(target: &TargetConfig, heading_rad: f64, R_ne: &Matrix3<f64>) -> Self {
+    /// seen from a frame with rotation `R_ne`, by a real camera with `R_ec` (real → `e`).
+    pub fn new(target: &TargetConfig, heading_rad: f64, R_ne: &Matrix3<f64>, R_ec: &Matrix3<f64>) -> Self {
         match target.shape {
             Shape::Flat => ShapeGeometry::Flat { area_m2: target.side_area_m2() },
             Shape::Box => {
@@ -159,7 +177,7 @@ impl ShapeGeometry {
                     let sign = |bit: usize| if k & bit == 0 { -1.0 } else { 1.0 };
                     *c = R_et * Vector3::new(sign(1) * half.x, sign(2) * half.y, sign(4) * half.z);
                 }
-                ShapeGeometry::Box { corners_e_m }
+                ShapeGeometry::Box { corners_e_m, R_ce: R_ec.transpose() }
             }
         }
     }
@@ -189,26 +207,31 @@ impl MeasurementContext {
                 };
                 Vector3::new(self.fx * x1 + self.cu, self.fy * x2 + self.cv, a)
             }
-            ShapeGeometry::Box { corners_e_m } => {
+            ShapeGeometry::Box { corners_e_m, R_ce } => {
                 let x3g = self.guarded_x3(x3.abs());
                 let p = Vector3::new(x1, x2, 1.0) / x3g;
+                // The bounding box in the real camera's normalised image.
                 let (mut umin, mut umax, mut vmin, mut vmax) = (f64::MAX, f64::MIN, f64::MAX, f64::MIN);
                 for c in corners_e_m.iter() {
-                    let q = p + c;
+                    let q = R_ce * (p + c);
                     let z = q.z.max(MIN_CORNER_DEPTH_M);
-                    let (u, v) = (self.fx * q.x / z + self.cu, self.fy * q.y / z + self.cv);
+                    let (u, v) = (q.x / z, q.y / z);
                     umin = umin.min(u);
                     umax = umax.max(u);
                     vmin = vmin.min(v);
                     vmax = vmax.max(v);
                 }
-                let area = (umax - umin) * (vmax - vmin);
+                // Mapped into `e` like a measured box: centre through the rotation, area by
+                // the homography's Jacobian 1/q3³ (geometry::rotate_feature).
+                let q = R_ce.transpose() * Vector3::new(0.5 * (umin + umax), 0.5 * (vmin + vmax), 1.0);
+                let q3 = q.z.max(1e-6);
+                let area = self.fx * self.fy * (umax - umin) * (vmax - vmin) / (q3 * q3 * q3);
                 let sgn = if x3 < 0.0 { -1.0 } else { 1.0 };
                 let a = match self.area {
                     AreaMeasurement::Area => area * sgn,
                     AreaMeasurement::Sqrt => area.sqrt() * sgn,
                 };
-                Vector3::new(0.5 * (umin + umax), 0.5 * (vmin + vmax), a)
+                Vector3::new(self.fx * q.x / q3 + self.cu, self.fy * q.y / q3 + self.cv, a)
             }
         }
     }
@@ -241,6 +264,35 @@ pub struct BoxMeasurement {
     pub r_diag: Vector3<f64>,
     /// The area (px²) in the estimator frame, whatever channel is measured.
     pub area_px2: f64,
+}
+
+/// Largest roll (rad) at which a box is de-rolled: beyond it the inversion below becomes
+/// ill-conditioned (it is singular at 45°).
+pub const MAX_DEROLL_RAD: f64 = 0.5;
+
+/// The extents `(w', h')` of an axis-aligned rectangle that, rotated by `roll_rad` in the
+/// image, has the axis-aligned bounding box `w × h`:
+/// `w = w' |cos| + h' |sin|`, `h = w' |sin| + h' |cos|`, inverted. A detector's box in a
+/// rolled camera encloses the rotated target, so its area over-states the target's by
+/// ≈ (w'² + h'²)·|roll| — first order in the roll, where the level mapping is exact for
+/// the centre. `None` when the roll is too large or the box is inconsistent with it.
+pub fn derolled_extents(w: f64, h: f64, roll_rad: f64) -> Option<(f64, f64)> {
+    if !(roll_rad.abs() <= MAX_DEROLL_RAD) {
+        return None;
+    }
+    let (s, c) = (roll_rad.sin().abs(), roll_rad.cos().abs());
+    let det = c * c - s * s;
+    let wp = (w * c - h * s) / det;
+    let hp = (h * c - w * s) / det;
+    (wp > 0.0 && hp > 0.0).then_some((wp, hp))
+}
+
+/// The in-image rotation of the real camera's image relative to the estimator frame's, at
+/// the principal point: the angle at which the estimator frame's x axis appears in the real
+/// image (`R_ec` maps real-camera coordinates into the estimator frame).
+pub fn image_roll_rad(R_ec: &Matrix3<f64>) -> f64 {
+    // The estimator frame's x axis in real-camera coordinates is the first row of R_ec.
+    R_ec[(0, 1)].atan2(R_ec[(0, 0)])
 }
 
 /// The initial features `[x1, x2, x3]` that reproduce a box measurement: exact for the flat
@@ -327,7 +379,7 @@ mod tests {
     fn box_initialisation_converges_to_the_generating_features() {
         let target = TargetConfig { shape: Shape::Box, ..TargetConfig::default() };
         let R_ne = *crate::geometry::R_bc_forward().matrix();
-        let shape = ShapeGeometry::new(&target, 0.7, &R_ne);
+        let shape = ShapeGeometry::new(&target, 0.7, &R_ne, &Matrix3::identity());
         let ctx = context(&Intrinsics::default(), &R_ne, AreaMeasurement::Sqrt, 1e-3, shape);
         let mut x = StateVector::zeros();
         x[X1] = 0.08;
@@ -340,9 +392,34 @@ mod tests {
     }
 
     #[test]
+    fn derolling_recovers_a_rotated_rectangle() {
+        for roll in [-0.4, -0.1, 0.0, 0.05, 0.3] {
+            let (wp, hp) = (120.0, 40.0);
+            // Bounding box of the rectangle rotated by `roll`.
+            let (s, c) = (f64::sin(roll).abs(), f64::cos(roll).abs());
+            let (w, h) = (wp * c + hp * s, wp * s + hp * c);
+            let (a, b) = derolled_extents(w, h, roll).unwrap();
+            assert!((a - wp).abs() < 1e-9 && (b - hp).abs() < 1e-9, "{roll}: {a} {b}");
+        }
+        assert_eq!(derolled_extents(100.0, 100.0, 0.7), None);
+        // A square box cannot come from a thin rectangle rolled by 0.3 rad.
+        assert_eq!(derolled_extents(100.0, 10.0, 0.3), None);
+    }
+
+    #[test]
+    fn image_roll_of_a_camera_rolled_about_its_optical_axis() {
+        let roll = 0.2;
+        // Real camera rolled by +0.2 about its z axis relative to the level one.
+        let R_ec = *nalgebra::Rotation3::from_axis_angle(&Vector3::z_axis(), roll).matrix();
+        // The level x axis appears at −roll in the real image... or +roll, as defined:
+        let phi = image_roll_rad(&R_ec);
+        assert!((phi.abs() - roll).abs() < 1e-12, "{phi}");
+    }
+
+    #[test]
     fn h_stays_finite_for_any_x3() {
         let target = TargetConfig { shape: Shape::Box, ..TargetConfig::default() };
-        for shape in [ShapeGeometry::Flat { area_m2: 6.9 }, ShapeGeometry::new(&target, 0.0, &Matrix3::identity())] {
+        for shape in [ShapeGeometry::Flat { area_m2: 6.9 }, ShapeGeometry::new(&target, 0.0, &Matrix3::identity(), &Matrix3::identity())] {
             let ctx = context(&Intrinsics::default(), &Matrix3::identity(), AreaMeasurement::Area, 1e-3, shape);
             for x3 in [-1.0, -1e-300, 0.0, 1e-300, 1e-12, 10.0] {
                 let mut x = StateVector::zeros();
