@@ -270,9 +270,12 @@ class Flight:
         self.t_mock_start = None
 
     # -- steps
-    def start_mock(self) -> MockHandle:
-        self.mock = start_mock("-v", *self.mock_args, autopilot=self.autopilot, hb_rate=self.hb_rate,
-                               mavsdk=True, workdir=self.out, truth=True, log_commands=True)
+    def start_mock(self, airborne: bool = False) -> MockHandle:
+        """The mock; `airborne`: armed in the air at the scenario's height, in the flavour's
+        hold mode (no fly.py needed: the fault tests start from there)."""
+        extra = ["--start-airborne", f"{max(start_height_m(self.scenario), 1.0):.2f}"] if airborne else []
+        self.mock = start_mock("-v", *extra, *self.mock_args, autopilot=self.autopilot, hb_rate=self.hb_rate,
+                               mavsdk=True, extra_links=1, workdir=self.out, truth=True, log_commands=True)
         self.t_mock_start = time.time()
         return self.mock
 
@@ -299,7 +302,7 @@ class Flight:
     def start_detector(self, duration_s: float, *extra: str, start_timeout: float = 20.0) -> float:
         """The fake detector for `duration_s` of scenario time; returns its t0 (UNIX s)."""
         self.detector = Proc("fake-detector", [self.bin, "fake-detector", "--scenario", str(scenario_path(self.scenario_name)),
-                                               "--link", f"udpout:127.0.0.1:{self.mock.companion_port}",
+                                               "--link", f"udpout:127.0.0.1:{self.mock.extra_ports[0]}",
                                                "--send", f"udp:127.0.0.1:{self.det_port}",
                                                "--truth", self.target_truth, "--duration", f"{duration_s:.2f}", *extra],
                              self.out)
@@ -330,11 +333,12 @@ class Flight:
         return json.loads(line) if line else {}
 
 
-def fly_scenario(f: Flight, duration_s: float) -> dict:
-    """Take off, engage, play `duration_s` of the scenario, land, stop; the metrics."""
+def fly_scenario(f: Flight, duration_s: float, land_after_s: float = 4.0) -> dict:
+    """Take off, engage, play `duration_s` of the scenario, land `land_after_s` after it
+    (about: fly.py's watch starts at take-off), stop everything but the mock; the metrics."""
     f.start_mock()
-    # fly.py watches for the scenario plus the start-up of boxtrack and the detector.
-    f.start_fly(watch_s=duration_s + 8.0)
+    # fly.py watches for the scenario plus the start-up of boxtrack and the detector (~1.5 s).
+    f.start_fly(watch_s=duration_s + 1.5 + land_after_s)
     f.start_boxtrack()
     f.start_detector(duration_s)
     f.detector.wait_exit(duration_s + 30.0)

@@ -76,7 +76,7 @@ class Tlog:
     attitude_setpoints: List[Tuple[float, Tuple[float, float, float, float]]] = field(default_factory=list)
     mode_commands: List[float] = field(default_factory=list)  # COMMAND_LONG DO_SET_MODE sent
     heartbeats_out: List[float] = field(default_factory=list)
-    heartbeats_in: List[float] = field(default_factory=list)
+    heartbeats_in: List[Tuple[float, int]] = field(default_factory=list)  # (t, custom_mode)
     local_position: List[float] = field(default_factory=list)
     attitude: List[float] = field(default_factory=list)
     bad_data: int = 0
@@ -137,8 +137,10 @@ def read_tlog(path) -> Tlog:
             out.attitude_setpoints.append((t, (m.body_roll_rate, m.body_pitch_rate, m.body_yaw_rate, m.thrust)))
         elif kind == "COMMAND_LONG" and ours and m.command == 176:
             out.mode_commands.append(t)
-        elif kind == "HEARTBEAT":
-            (out.heartbeats_out if ours else out.heartbeats_in).append(t)
+        elif kind == "HEARTBEAT" and ours:
+            out.heartbeats_out.append(t)
+        elif kind == "HEARTBEAT" and comp == AUTOPILOT_COMPONENT:
+            out.heartbeats_in.append((t, m.custom_mode))
         elif kind == "LOCAL_POSITION_NED" and comp == AUTOPILOT_COMPONENT:
             out.local_position.append(t)
         elif kind == "ATTITUDE" and comp == AUTOPILOT_COMPONENT:
