@@ -26,6 +26,8 @@ FLAVOURS = ["px4", "ardupilot"]
 PILOT_MODE = {"px4": "POSCTL", "ardupilot": "LOITER"}
 COMMANDABLE = {"px4": "OFFBOARD", "ardupilot": "GUIDED"}
 BOXTRACK = [1, 191]
+# The fault tests' scenario: a slow target that stays in view while the vehicle does not follow.
+CREEP = str(Path(__file__).resolve().parent / "scenarios" / "creep.toml")
 CONTROL_PERIOD_S = 0.02  # configs/sitl.toml / the scenarios: 50 Hz
 # Loopback, the mock's 100 Hz loop (it reads its socket once per 10 ms step) and scheduling
 # on a loaded 2-core machine.
@@ -88,7 +90,7 @@ def first_applied_setpoint(commands: List[dict]) -> Optional[dict]:
 
 
 def airborne_flight(tmp_path: Path, flavour: str, *mock_args: str, detector_s: float, mode: str = "velocity",
-                    scenario: str = "paper", run_overrides: Optional[dict] = None) -> demo.Flight:
+                    scenario: str = CREEP, run_overrides: Optional[dict] = None) -> demo.Flight:
     """A flight that starts in the air (mock --start-airborne), boxtrack engaged and the fake
     detector running for `detector_s`. The caller stops it (use it in a `with`)."""
     f = demo.Flight(tmp_path, flavour, scenario, mode, boxtrack_bin(), mock_args=mock_args,
