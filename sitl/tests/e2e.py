@@ -76,6 +76,13 @@ def setpoints_from_boxtrack(commands: List[dict]) -> List[dict]:
     return [r for r in commands if r["type"] in kinds and r["src"] == BOXTRACK]
 
 
+def is_exact_zero(r: dict) -> bool:
+    """A velocity setpoint of exactly zero velocity and yaw rate: the runtime's latched
+    "proof of life" (docs/run.md), which autopilots ignore outside offboard/GUIDED."""
+    f = r["fields"]
+    return r["type"] == "SET_POSITION_TARGET_LOCAL_NED" and all(f[k] == 0.0 for k in ("vx", "vy", "vz", "yaw_rate"))
+
+
 def mode_commands_from_boxtrack(commands: List[dict]) -> List[dict]:
     return [r for r in commands if r["src"] == BOXTRACK and r["type"] in ("COMMAND_LONG", "SET_MODE")
             and (r["type"] == "SET_MODE" or r["fields"].get("command") == 176)]

@@ -16,7 +16,7 @@ import time
 import pytest
 
 from e2e import (CONTROL_PERIOD_S, FLAVOURS, PILOT_MODE, TRANSPORT_MARGIN_S, airborne_flight,
-                 boot_to_unix, events, first_applied_setpoint, mode_commands_from_boxtrack, rows_in,
+                 boot_to_unix, events, first_applied_setpoint, is_exact_zero, mode_commands_from_boxtrack, rows_in,
                  setpoints_from_boxtrack, tlog_metrics, wait_until)
 
 FAULT_AT_S = 8.0  # mock boot time of the fault; boxtrack engages about 1.5 s after boot
@@ -48,14 +48,21 @@ def test_pilot_mode_change_stops_commanding_within_a_period_and_never_reengages(
     engaged_mode = next(cm for t, cm in reversed(tlog.heartbeats_in) if t < t_change)
     t_seen = next(t for t, cm in tlog.heartbeats_in if t >= t_change and cm != engaged_mode)
     assert t_seen - t_change <= 1.5 / f.hb_rate, (t_seen - t_change)
-    last_sp = max(r["t_unix_s"] for r in setpoints_from_boxtrack(commands))
-    assert last_sp <= t_seen + CONTROL_PERIOD_S + TRANSPORT_MARGIN_S, (
-        f"setpoint {last_sp - t_seen:.3f} s after boxtrack saw the pilot's mode change")
-    # Not re-engaged: no mode request, no setpoint, while boxes kept arriving.
+    # Commanding stops: the last setpoint that could move the vehicle reaches the mock within
+    # a control period (+ transport) of the heartbeat; after it, only the runtime's latched
+    # proof of life — exact zeros, which the autopilot does not apply (PX4 needs a live stream
+    # to let the operator re-engage deliberately; docs/run.md).
+    stop_by = t_seen + CONTROL_PERIOD_S + TRANSPORT_MARGIN_S
+    sps = setpoints_from_boxtrack(commands)
+    last_cmd = max(r["t_unix_s"] for r in sps if not is_exact_zero(r))
+    assert last_cmd <= stop_by, f"a moving setpoint {last_cmd - t_seen:.3f} s after boxtrack saw the change"
+    later = [r for r in sps if r["t_unix_s"] > stop_by]
+    assert all(is_exact_zero(r) and r["result"] != "applied" for r in later), later[:3]
+    assert all(sp == (0.0, 0.0, 0.0, 0.0) for ts, sp in tlog.setpoints() if ts > t_seen + CONTROL_PERIOD_S)
+    # Not re-engaged: no mode request, no mode change, while boxes kept arriving.
     assert not [r for r in mode_commands_from_boxtrack(commands) if r["t_unix_s"] > t_change]
     assert not [r for r in events(commands, "MODE_CHANGE") if r["t_unix_s"] > t_change]
     assert len([t for t in tlog.boxes if t > t_seen + 1.0]) >= 150, "boxes must flow after the override"
-    assert not [ts for ts, _ in tlog.setpoints() if ts > t_seen + CONTROL_PERIOD_S + TRANSPORT_MARGIN_S]
 
 
 @pytest.mark.parametrize("flavour", FLAVOURS)
@@ -75,9 +82,16 @@ def test_telemetry_loss_stops_and_stays_disengaged_after_it_returns(flavour, tmp
     last_hb = max(t for t, _ in tlog.heartbeats_in if t < t_start + 0.1)
     lost = [t for t in tlog.statustext_times("link lost") if t > t_start]
     assert lost and 2.0 <= lost[0] - last_hb <= 2.0 + 3 * CONTROL_PERIOD_S, (lost, last_hb)
-    # Stopped: nothing sent after the latch, and so nothing arrives after the blackout.
-    assert not [ts for ts, _ in tlog.setpoints() if ts > lost[0] + CONTROL_PERIOD_S]
-    assert not [r for r in setpoints_from_boxtrack(commands) if r["t_unix_s"] > t_start]
+    # Stopped: nothing that could move the vehicle after the latch. PX4 failed safe to HOLD,
+    # so the latched proof of life (exact zeros, not applied) flows once the link is back;
+    # ArduPilot is still in GUIDED, where a setpoint would fly: nothing at all.
+    assert all(sp == (0.0, 0.0, 0.0, 0.0) for ts, sp in tlog.setpoints() if ts > lost[0] + CONTROL_PERIOD_S)
+    after = [r for r in setpoints_from_boxtrack(commands) if r["t_unix_s"] > t_start]
+    assert all(is_exact_zero(r) and r["result"] != "applied" for r in after), after[:3]
+    if flavour == "px4":
+        assert [r for r in after if r["t_unix_s"] > t_end], "PX4 in HOLD: the proof of life resumes"
+    else:
+        assert not after, after[:3]
     assert not [r for r in mode_commands_from_boxtrack(commands) if r["t_unix_s"] > t_start]
     # Telemetry and boxes did come back, and boxtrack stayed off.
     assert [t for t, _ in tlog.heartbeats_in if t > t_end + 1.0], "telemetry did not return"

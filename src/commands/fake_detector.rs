@@ -26,7 +26,9 @@ use tokio::time::MissedTickBehavior;
 
 use crate::fake_detector::{datagram, truth_row, Counts, FakeDetector, Meta, Placement, PlacementMode, StartRule, TRUTH_HEADER};
 use crate::link::connection::{self, unix_now_s, LinkAddress, LinkConfig, LinkRx, LinkTx};
+use crate::link::flavour::AutopilotConfig;
 use crate::link::messages;
+use crate::link::signing::SecurityConfig;
 use crate::link::vehicle::{stream_request_messages, StreamRates, VehicleConfig, VehicleTracker};
 use crate::sim::scenario::Scenario;
 
@@ -162,7 +164,9 @@ struct Loop {
 
 async fn run(setup: Setup, args: &Args) -> anyhow::Result<()> {
     let link_cfg = LinkConfig { url: args.link.clone(), ..LinkConfig::default() };
-    let (mut rx, mut tx) = connection::open(&link_cfg).await.with_context(|| format!("--link {}", args.link))?;
+    let (mut rx, mut tx) = connection::open(&link_cfg, &AutopilotConfig::default(), &SecurityConfig::default())
+        .await
+        .with_context(|| format!("--link {}", args.link))?;
     let out = UdpSocket::bind(if setup.send_to.is_ipv4() { "127.0.0.1:0" } else { "[::1]:0" }).await.context("detection socket")?;
     let truth = args.truth.as_deref().map(Truth::create).transpose()?;
     let camera_hz = setup.scenario.rates.camera_hz;
