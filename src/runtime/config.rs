@@ -11,7 +11,6 @@
 
 use std::path::PathBuf;
 
-use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
 
 use crate::camera::Intrinsics;
@@ -20,12 +19,11 @@ use crate::controller::body_rate::BodyRateConfig;
 use crate::controller::{ControllerConfig, EnvelopeConfig};
 use crate::detection::{DetectionConfig, DetectionSource};
 use crate::estimator::EstimatorConfig;
-use crate::geometry::CameraMount;
 use crate::link::connection::LinkConfig;
 use crate::link::flavour::AutopilotConfig;
 use crate::link::signing::SecurityConfig;
 
-use super::supervisor::{EngageMode, LostAction, SupervisorConfig};
+use super::supervisor::{EngageMode, LostAction};
 
 /// The whole file. Every section is optional; what is missing takes its defaults.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
@@ -104,6 +102,8 @@ pub struct Overrides {
     pub dry_run: bool,
 }
 
+pub use crate::camera::MountConfig;
+
 /// `[camera]`: intrinsics and how the camera is fixed to the body.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default)]
 #[serde(deny_unknown_fields, default)]
@@ -119,33 +119,6 @@ impl Validate for CameraConfig {
     }
 }
 
-/// `[camera.mount]`: a forward camera tilted about the body's y axis, at a lever arm.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default)]
-#[serde(deny_unknown_fields, default)]
-pub struct MountConfig {
-    /// Tilt of the optical axis above the body's forward axis (deg); −90 looks straight
-    /// down. Default 0.
-    pub pitch_up_deg: f64,
-    /// Optical centre from the vehicle's reference point, body FRD (m). Default 0.
-    pub lever_b_m: [f64; 3],
-}
-
-impl Validate for MountConfig {
-    fn validate(&self, key: &str) -> Result<(), ConfigError> {
-        ConfigError::in_range(key, "pitch_up_deg", self.pitch_up_deg, -90.0, 90.0)?;
-        if !self.lever_b_m.iter().all(|v| v.is_finite() && v.abs() <= 10.0) {
-            return Err(ConfigError::new(ConfigError::key(key, "lever_b_m"), "must be 3 finite numbers within ±10 m"));
-        }
-        Ok(())
-    }
-}
-
-impl MountConfig {
-    pub fn mount(&self) -> CameraMount {
-        CameraMount::forward(self.pitch_up_deg.to_radians(), Vector3::from(self.lever_b_m))
-    }
-}
-
 /// What the runtime streams.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
 #[serde(rename_all = "kebab-case")]
@@ -157,7 +130,7 @@ pub enum CommandMode {
     BodyRate,
 }
 
-/// `[runtime]`: the loop's timing and the supervisor's policy.
+/// `[runtime]`: the loop's timing and the supervisor's policy (`Supervisor::new` takes it).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct RuntimeConfig {
@@ -232,24 +205,6 @@ impl Validate for RuntimeConfig {
             ));
         }
         Ok(())
-    }
-}
-
-impl RuntimeConfig {
-    pub fn supervisor(&self) -> SupervisorConfig {
-        SupervisorConfig {
-            control_period_s: 1.0 / self.control_rate_hz,
-            track_timeout_s: self.track_timeout_s,
-            coast_s: self.coast_s,
-            lost_s: self.lost_s,
-            lost_action: self.lost_action,
-            link_timeout_s: self.link_timeout_s,
-            engage: self.engage,
-            engage_stream_s: self.engage_stream_s,
-            engage_requires_armed: self.engage_requires_armed,
-            mode_confirm_s: self.mode_confirm_s,
-            mode_attempts: self.mode_attempts,
-        }
     }
 }
 
