@@ -51,6 +51,15 @@ pub trait ProcessModel<const N: usize> {
     fn linear(&self, dx: &SVector<f64, N>) -> SVector<f64, N> {
         self.propagate(dx) - self.propagate(&SVector::zeros())
     }
+    /// `propagate` at every column of `xs`; a model overrides it to evaluate many states
+    /// at once (SIMD across them).
+    fn propagate_columns<const C: usize>(&self, xs: &SMatrix<f64, N, C>) -> SMatrix<f64, N, C> {
+        let mut out = *xs;
+        for (mut o, x) in out.column_iter_mut().zip(xs.column_iter()) {
+            o.copy_from(&self.propagate(&x.into_owned()));
+        }
+        out
+    }
 }
 
 /// A measurement model with `M` rows.
@@ -157,6 +166,20 @@ impl<const N: usize> SigmaRoot<N> {
         SVector::from_column_slice(&self.S.as_slice()[k * N..(k + 1) * N])
     }
 
+    /// All sigma points as columns: `x`, then `x + S_k`, then `x − S_k` (`L = 2N + 1`).
+    fn points<const L: usize>(&self) -> SMatrix<f64, N, L> {
+        let mut p = [[0.0; N]; L];
+        let x = self.x.as_slice();
+        p[0].copy_from_slice(x);
+        for (k, sk) in self.S.as_slice().chunks_exact(N).enumerate() {
+            for (i, (xi, si)) in x.iter().zip(sk).enumerate() {
+                p[1 + k][i] = xi + si;
+                p[1 + N + k][i] = xi - si;
+            }
+        }
+        SMatrix::from(p)
+    }
+
     /// The sigma point `x + S_k` (`sign` 1) or `x − S_k` (`sign` −1).
     fn point(&self, k: usize, sign: f64) -> SVector<f64, N> {
         let mut p = self.x;
@@ -169,24 +192,23 @@ impl<const N: usize> SigmaRoot<N> {
 
 /// A function's values at the sigma points, grouped by pairs: the centre value `y0` and, per
 /// column `k` of the square root, the difference `D_k = y(x + S_k) − y(x − S_k)` and the
-/// curvature `A_k = y(x + S_k) + y(x − S_k) − 2 y0`. `A` is zero in the columns from `a_cols`
-/// on and in the rows from `a_rows` on (where the function is affine).
+/// curvature `A_k = y(x + S_k) + y(x − S_k) − 2 y0`. Where the function is affine, `A` is
+/// zero: in the columns from `a_cols` on or in the rows from `a_rows` on (the bounds are
+/// arguments, not fields, so that they stay compile-time constants where they are).
 struct Pairs<const R: usize, const N: usize> {
     y0: [f64; R],
     D: [[f64; R]; N],
     A: [[f64; R]; N],
-    a_cols: usize,
-    a_rows: usize,
 }
 
 impl<const R: usize, const N: usize> Pairs<R, N> {
-    fn new(y0: [f64; R], a_cols: usize, a_rows: usize) -> Self {
-        Self { y0, D: [[0.0; R]; N], A: [[0.0; R]; N], a_cols: a_cols.min(N), a_rows: a_rows.min(R) }
+    fn new(y0: [f64; R]) -> Self {
+        Self { y0, D: [[0.0; R]; N], A: [[0.0; R]; N] }
     }
 
     /// Stores the pair `(y(x + S_k), y(x − S_k))` of column `k`, rows `..rows`.
     #[inline(always)]
-    fn set(&mut self, k: usize, plus: &SVector<f64, R>, minus: &SVector<f64, R>, rows: usize) {
+    fn set(&mut self, k: usize, plus: &[f64], minus: &[f64], rows: usize) {
         for i in 0..rows {
             self.D[k][i] = plus[i] - minus[i];
             self.A[k][i] = (plus[i] - self.y0[i]) + (minus[i] - self.y0[i]);
@@ -243,12 +265,7 @@ impl<const N: usize, const L: usize> Ukf<N, L> {
     /// whether jitter was needed.
     pub fn sigma_points(&self, b: &Belief<N>) -> Result<(SMatrix<f64, N, L>, bool), UkfError> {
         let root = self.sigma_root(b)?;
-        let points = SMatrix::<f64, N, L>::from_fn(|i, j| match j {
-            0 => root.x[i],
-            j if j <= N => root.point(j - 1, 1.0)[i],
-            j => root.point(j - N - 1, -1.0)[i],
-        });
-        Ok((points, root.jittered))
+        Ok((root.points(), root.jittered))
     }
 
     fn sigma_root(&self, b: &Belief<N>) -> Result<SigmaRoot<N>, UkfError> {
@@ -260,12 +277,13 @@ impl<const N: usize, const L: usize> Ukf<N, L> {
     pub fn predict<F: ProcessModel<N>>(&self, prior: &Belief<N>, f: &F, Q: &SMatrix<f64, N, N>) -> Result<Prediction<N>, UkfError> {
         let root = self.sigma_root(prior)?;
         let nonlinear = F::AFFINE_FROM.min(N);
-        let y0 = f.propagate(&root.x);
+        let ys = f.propagate_columns(&root.points::<L>());
+        let y = |j: usize| &ys.as_slice()[j * N..(j + 1) * N];
         // Every pair has a curvature in the nonlinear rows; the affine rows have none and
         // their difference is 2 F S_k.
-        let mut pairs = Pairs::<N, N>::new(y0.into(), N, nonlinear);
+        let mut pairs = Pairs::<N, N>::new(ys.column(0).into_owned().into());
         for k in 0..N {
-            pairs.set(k, &f.propagate(&root.point(k, 1.0)), &f.propagate(&root.point(k, -1.0)), nonlinear);
+            pairs.set(k, y(1 + k), y(1 + N + k), nonlinear);
             if nonlinear < N {
                 let g = f.linear(&root.column(k));
                 for i in nonlinear..N {
@@ -276,7 +294,7 @@ impl<const N: usize, const L: usize> Ukf<N, L> {
         if !pairs.is_finite() {
             return Err(UkfError::NonFinite);
         }
-        let (x, spread) = self.moments(&pairs);
+        let (x, spread) = self.moments(&pairs, N, nonlinear);
         Ok(Prediction { belief: Belief { x, P: spread + Q }, spread, jittered: root.jittered })
     }
 
@@ -288,10 +306,10 @@ impl<const N: usize, const L: usize> Ukf<N, L> {
     ) -> Result<MeasurementPrediction<N, M>, UkfError> {
         let root = self.sigma_root(predicted)?;
         let nonlinear = H::AFFINE_FROM.min(N);
-        let mut pairs = Pairs::<M, N>::new(h.measure(&root.x).into(), nonlinear, M);
+        let mut pairs = Pairs::<M, N>::new(h.measure(&root.x).into());
         for k in 0..N {
             if k < nonlinear {
-                pairs.set(k, &h.measure(&root.point(k, 1.0)), &h.measure(&root.point(k, -1.0)), M);
+                pairs.set(k, h.measure(&root.point(k, 1.0)).as_slice(), h.measure(&root.point(k, -1.0)).as_slice(), M);
             } else {
                 // S_k is zero in the nonlinear states: h(x ± S_k) = h(x) ± H S_k.
                 let g = h.linear(&root.column(k));
@@ -303,7 +321,7 @@ impl<const N: usize, const L: usize> Ukf<N, L> {
         if !pairs.is_finite() {
             return Err(UkfError::NonFinite);
         }
-        let (z, Pzz) = self.moments(&pairs);
+        let (z, Pzz) = self.moments(&pairs, nonlinear, M);
         // The state deviations are 0 and ±S_k, with equal weights W: Pxz = W Σ_k S_k D_kᵀ.
         let Pxz = lower_times_pairs(&root.S, self.wc[1], &pairs.D);
         Ok(MeasurementPrediction { z, Pzz, Pxz, jittered: root.jittered })
@@ -316,9 +334,9 @@ impl<const N: usize, const L: usize> Ukf<N, L> {
     /// `spread = Wc_0 c cᵀ + 2W Σ_k m_k m_kᵀ + (W/2) Σ_k D_k D_kᵀ`. Exactly the unscented
     /// transform, with half the outer products (and only their lower triangles).
     #[inline(always)]
-    fn moments<const R: usize>(&self, p: &Pairs<R, N>) -> (SVector<f64, R>, SMatrix<f64, R, R>) {
+    fn moments<const R: usize>(&self, p: &Pairs<R, N>, cols: usize, rows: usize) -> (SVector<f64, R>, SMatrix<f64, R, R>) {
         let w = self.wc[1];
-        let (rows, cols) = (p.a_rows, p.a_cols);
+        let (cols, rows) = (cols.min(N), rows.min(R));
         let mut c = [0.0; R];
         for a in &p.A[..cols] {
             for (ci, ai) in c[..rows].iter_mut().zip(a) {
@@ -355,17 +373,17 @@ impl<const N: usize, const L: usize> Ukf<N, L> {
     ) -> Result<Correction<N, M>, UkfError> {
         let S = mp.Pzz + R;
         let l = cholesky(&S).ok_or(UkfError::InnovationNotPositiveDefinite)?;
-        // With S = L Lᵀ and B = L⁻¹ Pxzᵀ: K = Pxz S⁻¹ = (L⁻ᵀ B)ᵀ and K S Kᵀ = Bᵀ B.
-        let B = forward_solve(&l, &mp.Pxz.transpose());
-        let K = back_solve(&l, &B).transpose();
+        // With S = L Lᵀ and B = L⁻¹ Pxzᵀ: K = Pxz S⁻¹ = (L⁻ᵀ B)ᵀ and K S Kᵀ = Bᵀ B. The
+        // solves run on rows: the rows of Pxzᵀ are Pxz's columns, those of Kᵀ K's.
+        let B = forward_rows(&l, mp.Pxz.data.0);
+        let K = SMatrix::<f64, N, M>::from(back_rows(&l, B));
         let nu = z - mp.z;
         let e = forward_solve(&l, &nu);
         let nis = e.dot(&e);
         let x = predicted.x + K * nu;
-        // P⁺ = P⁻ − Bᵀ B, as rank-one updates by the rows of B (the columns of Bᵀ), in
-        // the lower triangle.
+        // P⁺ = P⁻ − Bᵀ B, as rank-one updates by the rows of B, in the lower triangle.
         let mut P = predicted.P.data.0;
-        for r in &B.transpose().data.0 {
+        for r in &B {
             add_outer_lower(&mut P, -1.0, r, N);
         }
         let belief = Belief { x, P: mirror_lower(P) };
@@ -436,29 +454,40 @@ pub fn symmetric<const D: usize>(a: &SMatrix<f64, D, D>) -> SMatrix<f64, D, D> {
 /// Lower Cholesky factor `L` (`L Lᵀ = A`) of a symmetric matrix, from its lower triangle;
 /// `None` unless it is numerically positive definite (a NaN fails too). Written out for
 /// these small static sizes (nalgebra's generic factorisation and solves cost several
-/// times more here).
+/// times more here). Computed as `A = L̃ D L̃ᵀ`, then `L = L̃ √D`: the chain from one pivot
+/// to the next is a reciprocal and two products, with no square root in it (the small
+/// factorisations here are latency-bound).
 pub fn cholesky<const D: usize>(a: &SMatrix<f64, D, D>) -> Option<SMatrix<f64, D, D>> {
-    // cols[j][i] = L(i, j): column-major, like SMatrix.
-    let mut cols = [[0.0f64; D]; D];
+    // Column-major like SMatrix: c[j][i] = (i, j). c = L̃ D (unscaled column), u = L̃.
+    let mut c = [[0.0f64; D]; D];
+    let mut u = [[0.0f64; D]; D];
     for j in 0..D {
-        let mut d = a[(j, j)];
-        for c in &cols[..j] {
-            d -= c[j] * c[j];
+        let (u_done, u_rest) = u.split_at_mut(j);
+        for i in j..D {
+            let mut s = a[(i, j)];
+            for (uk, ck) in u_done.iter().zip(&c[..j]) {
+                s -= uk[i] * ck[j];
+            }
+            c[j][i] = s;
         }
+        let d = c[j][j];
         if !(d > 0.0) {
             return None;
         }
-        let ljj = d.sqrt();
-        cols[j][j] = ljj;
-        for i in j + 1..D {
-            let mut s = a[(i, j)];
-            for c in &cols[..j] {
-                s -= c[i] * c[j];
-            }
-            cols[j][i] = s / ljj;
+        let inv = 1.0 / d;
+        for (ui, ci) in u_rest[0][j..].iter_mut().zip(&c[j][j..]) {
+            *ui = ci * inv;
         }
     }
-    Some(SMatrix::from(cols))
+    let mut l = [[0.0f64; D]; D];
+    for j in 0..D {
+        let r = c[j][j].sqrt();
+        for (li, ui) in l[j][j + 1..].iter_mut().zip(&u[j][j + 1..]) {
+            *li = ui * r;
+        }
+        l[j][j] = r;
+    }
+    Some(SMatrix::from(l))
 }
 
 /// Solves `L Lᵀ X = B` by forward and back substitution, `L` from `cholesky`.
@@ -468,32 +497,51 @@ pub fn cholesky_solve<const D: usize, const K: usize>(l: &SMatrix<f64, D, D>, b:
 
 /// Solves `L X = B` (forward substitution), `L` lower triangular.
 pub fn forward_solve<const D: usize, const K: usize>(l: &SMatrix<f64, D, D>, b: &SMatrix<f64, D, K>) -> SMatrix<f64, D, K> {
-    let mut x = *b;
-    for col in x.as_mut_slice().chunks_exact_mut(D) {
-        for i in 0..D {
-            let mut s = col[i];
-            for k in 0..i {
-                s -= l[(i, k)] * col[k];
-            }
-            col[i] = s / l[(i, i)];
-        }
-    }
-    x
+    SMatrix::<f64, K, D>::from(forward_rows(l, b.transpose().data.0)).transpose()
 }
 
 /// Solves `Lᵀ X = B` (back substitution), `L` lower triangular.
 pub fn back_solve<const D: usize, const K: usize>(l: &SMatrix<f64, D, D>, b: &SMatrix<f64, D, K>) -> SMatrix<f64, D, K> {
-    let mut x = *b;
-    for col in x.as_mut_slice().chunks_exact_mut(D) {
-        for i in (0..D).rev() {
-            let mut s = col[i];
-            for k in i + 1..D {
-                s -= l[(k, i)] * col[k];
+    SMatrix::<f64, K, D>::from(back_rows(l, b.transpose().data.0)).transpose()
+}
+
+/// `L X = B` with `B` and `X` as rows (`rows[i]` is row `i`): each step is AXPYs across all
+/// right-hand sides at once.
+fn forward_rows<const D: usize, const K: usize>(l: &SMatrix<f64, D, D>, mut rows: [[f64; K]; D]) -> [[f64; K]; D] {
+    for i in 0..D {
+        let (done, rest) = rows.split_at_mut(i);
+        let row = &mut rest[0];
+        for (k, xk) in done.iter().enumerate() {
+            let lik = l[(i, k)];
+            for (r, x) in row.iter_mut().zip(xk) {
+                *r -= lik * x;
             }
-            col[i] = s / l[(i, i)];
+        }
+        let inv = 1.0 / l[(i, i)];
+        for r in row.iter_mut() {
+            *r *= inv;
         }
     }
-    x
+    rows
+}
+
+/// `Lᵀ X = B` with `B` and `X` as rows.
+fn back_rows<const D: usize, const K: usize>(l: &SMatrix<f64, D, D>, mut rows: [[f64; K]; D]) -> [[f64; K]; D] {
+    for i in (0..D).rev() {
+        let (head, done) = rows.split_at_mut(i + 1);
+        let row = &mut head[i];
+        for (k, xk) in done.iter().enumerate() {
+            let lki = l[(i + 1 + k, i)];
+            for (r, x) in row.iter_mut().zip(xk) {
+                *r -= lki * x;
+            }
+        }
+        let inv = 1.0 / l[(i, i)];
+        for r in row.iter_mut() {
+            *r *= inv;
+        }
+    }
+    rows
 }
 
 /// Lower Cholesky factor of a symmetric matrix, with a jitter fallback: returns the factor
