@@ -65,8 +65,10 @@ def test_tlog_holds_every_stream_at_its_rate(long_flight):
     assert 0.9 * hb_in <= r["heartbeat_in"] <= 1.1 * hb_in, r  # the mock's --hb-rate
     assert 45.0 <= r["setpoints"] <= 55.0, r  # the 50 Hz control rate
     assert 48.0 <= r["detections"] <= 51.0, r  # one DET_TIME per camera frame (50 Hz)
-    # One estimate per box: every frame but the detector's 5% dropouts.
-    assert 0.9 * r["detections"] <= r["estimates"] <= r["detections"], r
+    # One estimate record per box the runtime selected (and so stepped the filter with), and
+    # most frames give one: the detector drops 5%, the selection's NIS gate some more.
+    assert len(t.estimates) == len(t.boxes), (len(t.estimates), len(t.boxes))
+    assert len(t.boxes) >= 0.75 * len(t.detections), (len(t.boxes), len(t.detections))
     # The 50 Hz boxtrack asks for (the mock's defaults are 50 and 30 Hz).
     assert 45.0 <= r["local_position_ned"] <= 55.0, r
     assert 45.0 <= r["attitude"] <= 55.0, r
