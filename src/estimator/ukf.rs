@@ -394,18 +394,18 @@ impl<const N: usize, const L: usize> Ukf<N, L> {
         // solves run on rows: the rows of Pxzᵀ are Pxz's columns, those of Kᵀ K's.
         let mut B = mp.Pxz.data.0;
         forward_rows(&l, &mut B);
-        let mut Kt = B;
-        back_rows(&l, &mut Kt);
-        let K = SMatrix::<f64, N, M>::from(Kt);
-        let nu = z - mp.z;
-        let e = forward_solve(&l, &nu);
-        let nis = e.dot(&e);
-        let x = predicted.x + K * nu;
         // P⁺ = P⁻ − Bᵀ B, as rank-one updates by the rows of B, in the lower triangle.
         let mut P = predicted.P.data.0;
         for r in &B {
             add_outer_lower(&mut P, -1.0, r, N);
         }
+        // Then B becomes Kᵀ, in place.
+        back_rows(&l, &mut B);
+        let K = SMatrix::<f64, N, M>::from(B);
+        let nu = z - mp.z;
+        let e = forward_solve(&l, &nu);
+        let nis = e.dot(&e);
+        let x = predicted.x + K * nu;
         let belief = Belief { x, P: mirror_lower(P) };
         if !(belief.is_finite() && nis.is_finite()) {
             return Err(UkfError::NonFinite);
