@@ -16,11 +16,23 @@
 //! - A latch is released only by the operator: a heartbeat in offboard/GUIDED that follows a
 //!   heartbeat in another mode (an edge boxtrack did not request). Then boxtrack commands
 //!   again. It never sends a mode request after a latch.
+//! - While latched (except at shutdown), and only while the heartbeat shows a mode *other*
+//!   than offboard/GUIDED, the tick sends `Command::ProofOfLife`: exactly zero velocity and
+//!   yaw rate. Autopilots ignore setpoints outside offboard/GUIDED, so this moves nothing,
+//!   but PX4 refuses a switch into offboard without a live stream: with it the operator can
+//!   re-engage deliberately. While the vehicle is in offboard/GUIDED and latched (lost
+//!   action `none`, or the link came back with the vehicle still in GUIDED) nothing is
+//!   sent, since there a setpoint would fly and the autopilot's own timeout must apply.
+//!   Boxes never trigger a setpoint while latched. On `Status::Engaged` / `Status::Rearmed`
+//!   the driver forgets its slew state, so the first tracking setpoint starts from the
+//!   vehicle's own velocity.
 //! - `engage = auto` requests offboard/GUIDED once, after streaming for `engage_stream_s`
 //!   with the vehicle armed, retrying `mode_attempts` times (confirmation from the heartbeat
 //!   only), then gives up (still streaming, so the operator can engage by hand).
 
 use serde::{Deserialize, Serialize};
+
+use super::config::RuntimeConfig;
 
 /// How boxtrack gets control of the vehicle.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -84,6 +96,9 @@ pub enum Command {
     Track,
     /// Zero velocity and zero yaw rate (through the envelope).
     Hold,
+    /// Exactly zero velocity and yaw rate, not slewed: the latched stream outside
+    /// offboard/GUIDED that only keeps PX4 willing to accept the operator's switch.
+    ProofOfLife,
 }
 
 /// Link and target phase: the states reported to the GCS.
@@ -259,26 +274,12 @@ impl Actions {
     }
 }
 
-/// Timing and policy of the state machine (from `[runtime]`).
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct SupervisorConfig {
-    pub control_period_s: f64,
-    pub track_timeout_s: f64,
-    pub coast_s: f64,
-    pub lost_s: f64,
-    pub lost_action: LostAction,
-    pub link_timeout_s: f64,
-    pub engage: EngageMode,
-    pub engage_stream_s: f64,
-    pub engage_requires_armed: bool,
-    pub mode_confirm_s: f64,
-    pub mode_attempts: u32,
-}
-
 /// The state machine. Times are seconds on the driver's monotonic clock.
 #[derive(Debug, Clone)]
 pub struct Supervisor {
-    cfg: SupervisorConfig,
+    cfg: RuntimeConfig,
+    /// `1 / cfg.control_rate_hz`.
+    control_period_s: f64,
     phase: Phase,
     engagement: Engagement,
     mode: Option<VehicleMode>,
@@ -293,8 +294,10 @@ pub struct Supervisor {
 }
 
 impl Supervisor {
-    pub fn new(cfg: SupervisorConfig) -> Self {
+    /// Timing and policy from the `[runtime]` section (validated).
+    pub fn new(cfg: RuntimeConfig) -> Self {
         Self {
+            control_period_s: 1.0 / cfg.control_rate_hz,
             cfg,
             phase: Phase::WaitingForLink,
             engagement: Engagement::Standby,
@@ -321,6 +324,14 @@ impl Supervisor {
     /// Whether setpoints flow now (the stream before engagement included).
     pub fn commanding(&self) -> bool {
         self.phase != Phase::WaitingForLink && !matches!(self.engagement, Engagement::Latched(_))
+    }
+
+    /// Whether the latched proof-of-life stream flows now: latched (not for shutdown), link
+    /// up, and the vehicle in a mode that ignores setpoints.
+    pub fn proof_of_life(&self) -> bool {
+        let latched = matches!(self.engagement, Engagement::Latched(l) if l != Latch::Shutdown);
+        let ignored = self.mode.is_some_and(|m| m != VehicleMode::Guided);
+        latched && ignored && self.phase != Phase::WaitingForLink
     }
 
     /// Whether the vehicle is flown by boxtrack's setpoints.
@@ -435,7 +446,7 @@ impl Supervisor {
         self.lost_progress = LostProgress::Pending;
         // Act on the box now, unless a box already did within half a period (a detector
         // faster than the control rate is thinned to at most twice the control rate).
-        let recent = self.last_box_setpoint_s.is_some_and(|t| now_s - t < 0.5 * self.cfg.control_period_s);
+        let recent = self.last_box_setpoint_s.is_some_and(|t| now_s - t < 0.5 * self.control_period_s);
         if self.commanding() && !recent {
             self.last_box_setpoint_s = Some(now_s);
             self.send(now_s, Command::Track, out);
@@ -451,15 +462,20 @@ impl Supervisor {
         self.progress_lost_action(now_s, out);
         // While boxes drive the stream (one within the last 1.25 periods) the tick only keeps
         // house; it sends when they pause, and never right after another setpoint.
-        let period = self.cfg.control_period_s;
+        let period = self.control_period_s;
         let boxes_driving = self.last_box_setpoint_s.is_some_and(|t| now_s - t < 1.25 * period);
         let recent = self.last_setpoint_s.is_some_and(|t| now_s - t < 0.5 * period);
-        if self.commanding() && !recent && !boxes_driving {
+        if recent || boxes_driving {
+            return;
+        }
+        if self.commanding() {
             let cmd = match self.phase {
                 Phase::Tracking | Phase::Coasting => Command::Track,
                 _ => Command::Hold,
             };
             self.send(now_s, cmd, out);
+        } else if self.proof_of_life() {
+            self.send(now_s, Command::ProofOfLife, out);
         }
     }
 
@@ -583,9 +599,9 @@ mod tests {
     const DT: f64 = 0.02;
     const OTHER: VehicleMode = VehicleMode::Other(3);
 
-    fn cfg(engage: EngageMode, lost_action: LostAction) -> SupervisorConfig {
-        SupervisorConfig {
-            control_period_s: DT,
+    fn cfg(engage: EngageMode, lost_action: LostAction) -> RuntimeConfig {
+        RuntimeConfig {
+            control_rate_hz: 1.0 / DT,
             track_timeout_s: 0.2,
             coast_s: 1.0,
             lost_s: 2.0,
@@ -596,6 +612,7 @@ mod tests {
             engage_requires_armed: true,
             mode_confirm_s: 2.0,
             mode_attempts: 3,
+            ..RuntimeConfig::default()
         }
     }
 
@@ -607,7 +624,7 @@ mod tests {
     }
 
     impl Run {
-        fn new(c: SupervisorConfig) -> Self {
+        fn new(c: RuntimeConfig) -> Self {
             Self { sup: Supervisor::new(c), t: 0.0, log: Vec::new() }
         }
         fn ev(&mut self, e: Event) -> Actions {
@@ -640,6 +657,13 @@ mod tests {
         }
         fn setpoints_since(&self, t0: f64) -> usize {
             self.since(t0).filter(|a| matches!(a, Action::SendSetpoint(_))).count()
+        }
+        /// Setpoints other than the latched proof of life.
+        fn commands_since(&self, t0: f64) -> usize {
+            self.since(t0).filter(|a| matches!(a, Action::SendSetpoint(Command::Track | Command::Hold))).count()
+        }
+        fn proof_of_life_since(&self, t0: f64) -> usize {
+            self.since(t0).filter(|a| *a == Action::SendSetpoint(Command::ProofOfLife)).count()
         }
         fn requests_since(&self, t0: f64) -> Vec<ModeGoal> {
             self.since(t0).filter_map(|a| if let Action::RequestMode(g) = a { Some(g) } else { None }).collect()
@@ -775,7 +799,8 @@ mod tests {
         assert!(a.contains(&Action::Status(Status::Latched(Latch::LostAction))));
         let t0 = r.t;
         r.run(5.0, Some(VehicleMode::Land), false);
-        assert_eq!(r.setpoints_since(t0), 0);
+        assert_eq!(r.commands_since(t0), 0, "landing is the autopilot's");
+        assert!(r.proof_of_life_since(t0) > 200, "zeros that LAND ignores, so the operator can take over");
         assert!(r.requests_since(t0).is_empty());
     }
 
@@ -881,7 +906,7 @@ mod tests {
         assert!(a.contains(&Action::Status(Status::Latched(Latch::Override))));
         let t0 = r.t;
         r.run(10.0, Some(VehicleMode::Other(7)), true);
-        assert_eq!(r.setpoints_since(t0), 0);
+        assert_eq!(r.commands_since(t0), 0);
         assert!(r.requests_since(t0).is_empty());
     }
 
@@ -898,11 +923,16 @@ mod tests {
             assert!(a.contains(&Action::Status(Status::Latched(Latch::Override))));
             assert!(!a.iter().any(|x| matches!(x, Action::SendSetpoint(_) | Action::RequestMode(_))));
             let t0 = r.t;
-            // Boxes, loss, the lost timer, many heartbeats: nothing goes out.
+            // Boxes, loss, the lost timer, many heartbeats: nothing but the proof of life,
+            // one per tick (boxes do not add any).
             r.run(5.0, Some(VehicleMode::Other(2)), true);
             r.run(10.0, Some(VehicleMode::Other(2)), false);
-            assert_eq!(r.setpoints_since(t0), 0, "{engage:?}");
+            assert_eq!(r.commands_since(t0), 0, "{engage:?}");
             assert!(r.requests_since(t0).is_empty(), "{engage:?}");
+            // 750 ticks: at most one each (boxes add none), and none missing but the tick
+            // right after the last box's setpoint.
+            let n = r.proof_of_life_since(t0);
+            assert!((749..=750).contains(&n), "{engage:?}: {n}");
         }
     }
 
@@ -911,10 +941,39 @@ mod tests {
         let mut r = engaged_manual(LostAction::Hold);
         r.hb(OTHER);
         assert_eq!(r.sup.engagement(), Engagement::Latched(Latch::Override));
+        r.t += DT;
+        assert!(r.ev(Event::Tick).contains(&Action::SendSetpoint(Command::ProofOfLife)));
         let a = r.hb(VehicleMode::Guided);
         assert!(a.contains(&Action::Status(Status::Rearmed)));
         r.t += DT;
         assert!(r.ev(Event::Tick).contains(&Action::SendSetpoint(Command::Hold)));
+        // Tracking resumes on the next box.
+        assert!(r.ev(Event::Detection).contains(&Action::SendSetpoint(Command::Track)));
+    }
+
+    #[test]
+    fn latched_in_offboard_is_silent_until_the_autopilot_leaves_it() {
+        let mut r = engaged_manual(LostAction::None);
+        r.run(0.5, Some(VehicleMode::Guided), true);
+        r.run(3.5, Some(VehicleMode::Guided), false);
+        assert_eq!(r.sup.engagement(), Engagement::Latched(Latch::LostAction));
+        let t0 = r.t;
+        // Still in offboard: a setpoint would fly, so nothing (the offboard-loss failsafe).
+        r.run(2.0, Some(VehicleMode::Guided), true);
+        assert_eq!(r.setpoints_since(t0), 0);
+        // The failsafe switches to another mode: the proof of life starts, boxes or not.
+        r.hb(OTHER);
+        let t1 = r.t;
+        r.run(1.0, Some(OTHER), true);
+        assert_eq!(r.commands_since(t1), 0);
+        assert_eq!(r.proof_of_life_since(t1), 50);
+        assert!(r.requests_since(0.0).is_empty());
+        // The operator switches back: engaged, commanding again.
+        assert!(r.hb(VehicleMode::Guided).contains(&Action::Status(Status::Rearmed)));
+        let t2 = r.t;
+        r.run(0.2, Some(VehicleMode::Guided), true);
+        assert_eq!(r.proof_of_life_since(t2), 0);
+        assert!(r.commands_since(t2) >= 10);
     }
 
     #[test]
@@ -934,8 +993,10 @@ mod tests {
         r.run(5.0, Some(VehicleMode::Guided), true);
         assert_eq!(r.setpoints_since(t0), 0);
         assert_eq!(r.sup.engagement(), Engagement::Latched(Latch::LinkLost));
-        // The operator switches away and back: engaged again.
+        // The operator switches away (the proof of life starts) and back: engaged again.
         r.hb(OTHER);
+        r.t += DT;
+        assert!(r.ev(Event::Tick).contains(&Action::SendSetpoint(Command::ProofOfLife)));
         r.hb(VehicleMode::Guided);
         assert!(r.sup.engaged());
     }
@@ -949,7 +1010,7 @@ mod tests {
         r.hb(OTHER);
         r.run(10.0, Some(OTHER), false);
         assert!(r.requests_since(0.0).is_empty());
-        assert_eq!(r.setpoints_since(4.1), 0);
+        assert_eq!(r.commands_since(4.1), 0);
     }
 
     #[test]
