@@ -190,6 +190,26 @@ impl ProcessModel<N_X> for TargetProcess {
     /// Many states at once: the RK4 runs on `Lanes` of `W` states (what fits the vector
     /// registers; the last group is padded with copies of its first state).
     fn propagate_columns<const C: usize>(&self, xs: &SMatrix<f64, N_X, C>) -> SMatrix<f64, N_X, C> {
+        #[cfg(target_arch = "x86_64")]
+        if std::is_x86_feature_detected!("avx") {
+            // SAFETY: the CPU has AVX (checked just above).
+            return unsafe { self.propagate_columns_avx(xs) };
+        }
+        self.propagate_lanes(xs)
+    }
+}
+
+impl TargetProcess {
+    /// `propagate_lanes` compiled for AVX: 4-wide registers with three-operand forms. No FMA,
+    /// so every lane computes exactly what the portable code does, bit for bit.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx")]
+    fn propagate_columns_avx<const C: usize>(&self, xs: &SMatrix<f64, N_X, C>) -> SMatrix<f64, N_X, C> {
+        self.propagate_lanes(xs)
+    }
+
+    #[inline(always)]
+    fn propagate_lanes<const C: usize>(&self, xs: &SMatrix<f64, N_X, C>) -> SMatrix<f64, N_X, C> {
         const W: usize = 4;
         let T = self.h_s * self.substeps as f64;
         let mut out = *xs;
@@ -578,6 +598,21 @@ mod tests {
         for p in 0..7 {
             let one = f.propagate(&xs.column(p).into_owned());
             assert_eq!(all.column(p), one.column(0), "column {p}");
+        }
+    }
+
+    /// The dispatched path (AVX where the CPU has it) computes exactly the portable lanes.
+    #[test]
+    fn the_dispatched_propagation_is_bit_identical_to_the_portable_one() {
+        let motion = CameraMotion {
+            R_ne0: Rotation3::new(Vector3::new(0.7, -0.3, -1.2)),
+            w_e_radps: Vector3::new(-0.2, 0.4, 0.1),
+            v_c_ned_mps: Vector3::new(2.0, 0.5, -0.4),
+        };
+        for dt in [0.02, 0.17] {
+            let f = TargetProcess::new(&motion, dt);
+            let xs = SMatrix::<f64, N_X, 19>::from_fn(|i, p| 0.07 * (i as f64 + 1.0) * (1.0 + 0.11 * p as f64) - 0.1 * (p % 4) as f64);
+            assert_eq!(f.propagate_columns(&xs), f.propagate_lanes(&xs), "dt {dt}");
         }
     }
 
