@@ -6,7 +6,9 @@ Usage: filterpy_compare.py [--steps N] [--py-steps M] [--runs R]
   BOXTRACK_BIN: the boxtrack binary (default: target/release/boxtrack, built if missing).
 
 Each run: `boxtrack bench --json --steps N --write-trace T` times the Rust step (predict +
-full update + adaptive Q, N = 150) and writes the trace of that stream; then filterpy
+full update + adaptive Q, N = 150; the default configuration, and the paper's filter exactly,
+`EstimatorConfig::paper()`, which is what filterpy can replay) and writes the trace of the
+paper-filter run; then filterpy
 (tests/golden/filterpy_ukf.py's Replay: UnscentedKalmanFilter + MerweScaledSigmaPoints on
 the paper's flat model with the same adaptive Q) replays the first M steps, timing
 predict + update + the adaptive-Q bookkeeping of each. filterpy has no NIS gate, so the
@@ -71,15 +73,16 @@ def main():
             rust = json.loads(out)
             py = time_filterpy(mod, trace, a.py_steps, gate=False)
             py_gate = time_filterpy(mod, trace, a.py_steps, gate=True)
-            rows.append((rust["step_ns_median"], rust["step_ns_median_n1500"], rust["step_ns_median_constant_q"], py, py_gate))
+            paper = rust["step_ns_median_paper"]
+            rows.append((rust["step_ns_median"], rust["step_ns_median_n1500"], rust["step_ns_median_constant_q"], py, py_gate, paper))
             print(f"run {run + 1}: rust median {rust['step_ns_median']} ns (N=1500 {rust['step_ns_median_n1500']} ns, "
-                  f"constant Q {rust['step_ns_median_constant_q']} ns, p99 {rust['step_ns_p99']} ns); "
+                  f"constant Q {rust['step_ns_median_constant_q']} ns, p99 {rust['step_ns_p99']} ns; paper's filter {paper} ns); "
                   f"filterpy median {py / 1000:.1f} µs (with gate {py_gate / 1000:.1f} µs); "
-                  f"ratio {py / rust['step_ns_median']:.0f}x")
+                  f"ratio {py / paper:.0f}x (paper's filter), {py / rust['step_ns_median']:.0f}x (default)")
     med = [statistics.median(c) for c in zip(*rows)]
-    print(f"median over {a.runs} runs: rust {med[0]:.0f} ns, filterpy {med[3] / 1000:.1f} µs, "
-          f"filterpy / rust = {med[3] / med[0]:.0f}x; N=1500 / N=150 = {med[1] / med[0]:.3f}; "
-          f"constant Q {med[2]:.0f} ns")
+    print(f"median over {a.runs} runs: rust {med[0]:.0f} ns (paper's filter {med[5]:.0f} ns), filterpy {med[3] / 1000:.1f} µs, "
+          f"filterpy / rust = {med[3] / med[5]:.0f}x on the same filter ({med[3] / med[0]:.0f}x against the default); "
+          f"N=1500 / N=150 = {med[1] / med[0]:.3f}; constant Q {med[2]:.0f} ns")
 
 
 if __name__ == "__main__":

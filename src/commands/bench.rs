@@ -6,7 +6,9 @@
 //! Each timed step is a predict, a full update (box + camera position) and an adaptive-Q
 //! sample, on the paper's geometry (`estimator::synthetic::bench_stream`), after a warm-up
 //! that fills even a 1500-sample window. Reported: median and p99 ns per step, adaptive Q
-//! on (N = 150), off, and on with N = 1500.
+//! on (N = 150), off, and on with N = 1500 — all with the default configuration — and the
+//! paper's filter exactly (`EstimatorConfig::paper()`, N = 150), which is what filterpy can
+//! replay (`--write-trace` records that run; `benches/filterpy_compare.py` compares them).
 
 use std::io::Write as _;
 use std::path::PathBuf;
@@ -28,8 +30,8 @@ pub struct Args {
     /// Timed steps per configuration.
     #[arg(long, default_value_t = 20_000)]
     pub steps: usize,
-    /// Also write the trace of the adaptive-Q run (the format `tests/golden/filterpy_ukf.py`
-    /// replays) to this file, for `benches/filterpy_compare.py`.
+    /// Also write the trace of the paper-configuration run (the format
+    /// `tests/golden/filterpy_ukf.py` replays) to this file, for `benches/filterpy_compare.py`.
     #[arg(long)]
     pub write_trace: Option<PathBuf>,
 }
@@ -74,8 +76,11 @@ pub fn main(args: Args) -> anyhow::Result<()> {
     let adaptive = time(bench_config(true, 150), &samples)?;
     let constant = time(bench_config(false, 150), &samples)?;
     let n1500 = time(bench_config(true, 1500), &samples)?;
+    // The paper's filter (diagonal Q, windowed adaptive Q with N = 150): what filterpy replays.
+    let paper_cfg = EstimatorConfig::paper();
+    let paper = time(paper_cfg, &samples)?;
     if let Some(path) = &args.write_trace {
-        let (text, _) = trace::record(&bench_config(true, 150), &Intrinsics::default(), &CameraMount::default(), &samples)?;
+        let (text, _) = trace::record(&paper_cfg, &Intrinsics::default(), &CameraMount::default(), &samples)?;
         std::fs::write(path, text).with_context(|| format!("writing {}", path.display()))?;
     }
     let out = if args.json {
@@ -84,6 +89,7 @@ pub fn main(args: Args) -> anyhow::Result<()> {
             "step_ns_p99": adaptive.p99_ns,
             "step_ns_median_constant_q": constant.median_ns,
             "step_ns_median_n1500": n1500.median_ns,
+            "step_ns_median_paper": paper.median_ns,
             "steps": args.steps,
         });
         format!("{obj}\n")
@@ -92,7 +98,12 @@ pub fn main(args: Args) -> anyhow::Result<()> {
             "estimator step (predict + full update + adaptive Q), {} timed steps after {} warm-up\n",
             args.steps, BENCH_WARMUP_STEPS
         );
-        for (name, t) in [("adaptive Q, N = 150", &adaptive), ("constant Q", &constant), ("adaptive Q, N = 1500", &n1500)] {
+        for (name, t) in [
+            ("adaptive Q, N = 150", &adaptive),
+            ("constant Q", &constant),
+            ("adaptive Q, N = 1500", &n1500),
+            ("paper's filter", &paper),
+        ] {
             out += &format!(
                 "  {name:<22} median {:>6} ns   p99 {:>6} ns   (adaptive Q in use: {:.0}% of steps)\n",
                 t.median_ns,
