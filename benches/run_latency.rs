@@ -49,7 +49,7 @@ fn quantile(v: &mut [f64], q: f64) -> f64 {
 async fn main() {
     let window_s: f64 = std::env::var("BOXTRACK_BENCH_S").ok().and_then(|s| s.parse().ok()).unwrap_or(20.0);
     let cfg = FakeConfig::px4();
-    let fake = FakeAutopilot::start(FakeConfig { custom_mode: cfg.offboard_mode(), ..cfg }).await;
+    let fake = FakeAutopilot::start(FakeConfig { operator_engages: true, ..cfg }).await;
     let det_port = {
         let s = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
         s.local_addr().unwrap().port()

@@ -17,6 +17,7 @@ pub mod controller;
 pub mod detection;
 pub mod estimator;
 pub mod fake_detector;
+pub mod flight;
 pub mod geometry;
 pub mod link;
 pub mod replay;

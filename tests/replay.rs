@@ -24,7 +24,7 @@ fn count_texts(s: &State, word: &str) -> usize {
 /// boxes again until tracking is regained. Returns the configuration used.
 async fn fly(tlog: &Path) -> RunConfig {
     let px4 = FakeConfig::px4();
-    let fake = FakeAutopilot::start(FakeConfig { custom_mode: px4.offboard_mode(), ..px4 }).await;
+    let fake = FakeAutopilot::start(FakeConfig { operator_engages: true, ..px4 }).await;
     let mut c = config_for(&fake, EngageMode::Manual);
     c.runtime.lost_s = 30.0;
     // The filter would bridge the ~1 s gap on its own: only the runtime's reset (recorded as

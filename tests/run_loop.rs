@@ -154,7 +154,7 @@ async fn latched_in_offboard_is_silent_and_the_zeros_resume_outside_it() {
     // vehicle has left offboard the zeros resume, and the operator's switch back works.
     let cfg = FakeConfig::px4();
     let (offboard, manual) = (cfg.offboard_mode(), cfg.manual_mode());
-    let fake = FakeAutopilot::start(FakeConfig { custom_mode: offboard, ..cfg }).await;
+    let fake = FakeAutopilot::start(FakeConfig { operator_engages: true, ..cfg }).await;
     let mut c = config_for(&fake, EngageMode::Manual);
     c.runtime.lost_action = boxtrack::runtime::supervisor::LostAction::None;
     c.runtime.coast_s = 0.3;
@@ -183,7 +183,7 @@ async fn latched_in_offboard_is_silent_and_the_zeros_resume_outside_it() {
 async fn link_loss_stops_and_the_return_stays_disengaged() {
     let cfg = FakeConfig::ardupilot();
     let (offboard, manual) = (cfg.offboard_mode(), cfg.manual_mode());
-    let fake = FakeAutopilot::start(FakeConfig { custom_mode: offboard, ..cfg }).await;
+    let fake = FakeAutopilot::start(FakeConfig { operator_engages: true, ..cfg }).await;
     let run = runtime::start(config_for(&fake, EngageMode::Manual)).await.unwrap();
     fake.wait_until(T, "engaged", |s| statustexts(s).iter().any(|t| t.contains("engaged"))).await;
     fake.set_heartbeats(false);
@@ -208,7 +208,7 @@ async fn link_loss_stops_and_the_return_stays_disengaged() {
 #[tokio::test]
 async fn detections_track_then_coast_then_hold() {
     let cfg = FakeConfig::px4();
-    let fake = FakeAutopilot::start(FakeConfig { custom_mode: cfg.offboard_mode(), ..cfg }).await;
+    let fake = FakeAutopilot::start(FakeConfig { operator_engages: true, ..cfg }).await;
     let mut c = config_for(&fake, EngageMode::Manual);
     c.runtime.lost_s = 30.0;
     let run = runtime::start(c).await.unwrap();

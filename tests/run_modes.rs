@@ -17,9 +17,9 @@ use run_fake::*;
 
 const T: Duration = Duration::from_secs(10);
 
-/// The fake in offboard/GUIDED from the start (manual engagement engages at once).
+/// The fake whose operator switches to offboard/GUIDED as soon as boxtrack streams.
 async fn engaged_fake(cfg: FakeConfig) -> FakeAutopilot {
-    FakeAutopilot::start(FakeConfig { custom_mode: cfg.offboard_mode(), ..cfg }).await
+    FakeAutopilot::start(FakeConfig { operator_engages: true, ..cfg }).await
 }
 
 fn heartbeats_after(s: &State, at: Instant) -> usize {
@@ -191,7 +191,8 @@ async fn lost_action_while_engaged(cfg: FakeConfig, action: LostAction, params: 
         let i_action = first_text_index(s, "lost action").expect("lost action statustext");
         assert!(i_lost < i_action && i_action < i_cmd, "{what}: lost {i_lost}, action {i_action}, command {i_cmd}");
         assert_eq!(s.custom_mode, mode_after, "{what}");
-        assert!(s.mode_changes.iter().all(|m| m.by_request));
+        // The operator's handover, then only boxtrack's own request.
+        assert_eq!(s.mode_changes.iter().filter(|m| !m.by_request).count(), 1, "{what}");
         // Handed over: only the exact-zero proof of life, which LAND / RTL ignore.
         let after = velocity_setpoints_after(s, handed + Duration::from_millis(35));
         assert!(!after.is_empty() && after.iter().all(|sp| *sp == [0.0; 4]), "{what}: {after:?}");

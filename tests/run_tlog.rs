@@ -58,7 +58,7 @@ fn rust_sources(tlog: &Path) -> BTreeMap<String, u64> {
 #[tokio::test]
 async fn pymavlink_reads_every_record_of_a_tracking_run() {
     let cfg = FakeConfig::px4();
-    let fake = FakeAutopilot::start(FakeConfig { custom_mode: cfg.offboard_mode(), ..cfg }).await;
+    let fake = FakeAutopilot::start(FakeConfig { operator_engages: true, ..cfg }).await;
     let dir = std::env::temp_dir().join(format!("boxtrack-run-tlog-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let tlog = dir.join("flight.tlog");

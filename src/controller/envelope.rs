@@ -60,6 +60,15 @@ impl LimitFlags {
     }
 }
 
+/// What the floor does below it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Climb {
+    /// Push back up above the floor (a tracking setpoint in flight).
+    BackAboveFloor,
+    /// Only refuse to descend (every hold: engaging on the ground must not take off).
+    Never,
+}
+
 /// The setpoint to send and which limits acted.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Limited {
@@ -100,10 +109,14 @@ impl Envelope {
     /// Limits `wanted` for a vehicle in state `vehicle`, `dt_s` after the previous call
     /// (module doc). `home_ned_m` is the origin of the altitude and the geofence.
     pub fn limit(&mut self, wanted: Setpoint, vehicle: &VehicleState, home_ned_m: Vector3<f64>, dt_s: f64) -> Limited {
+        self.limit_with(wanted, vehicle, home_ned_m, dt_s, Climb::BackAboveFloor)
+    }
+
+    fn limit_with(&mut self, wanted: Setpoint, vehicle: &VehicleState, home_ned_m: Vector3<f64>, dt_s: f64, climb: Climb) -> Limited {
         let dt_ok = dt_s.is_finite() && dt_s >= 0.0;
         let inputs_ok = wanted.is_finite() && vehicle.is_finite() && home_ned_m.iter().all(|v| v.is_finite());
         let out = if dt_ok && inputs_ok {
-            self.limit_valid(wanted, vehicle, &home_ned_m, dt_s.min(self.cfg.max_dt_s))
+            self.limit_valid(wanted, vehicle, &home_ned_m, dt_s.min(self.cfg.max_dt_s), climb)
         } else {
             self.forced_hold(dt_ok.then(|| dt_s.min(self.cfg.max_dt_s)))
         };
@@ -118,14 +131,26 @@ impl Envelope {
     }
 
     /// The zero-velocity hold (the runtime's lost state), through the same limits: slewed,
-    /// and still climbing back above the floor or inside the fence if the vehicle is out.
+    /// and moving back inside the fence if the vehicle is out. The hold never climbs: below the floor it only refuses to descend (a vehicle engaged
+    /// on the ground stays there), while beyond the fence it still moves back inside.
     pub fn hold(&mut self, vehicle: &VehicleState, home_ned_m: Vector3<f64>, dt_s: f64) -> Limited {
-        let mut out = self.limit(Setpoint::HOLD, vehicle, home_ned_m, dt_s);
+        let mut out = self.limit_with(Setpoint::HOLD, vehicle, home_ned_m, dt_s, Climb::Never);
         out.flags.hold = true;
         out
     }
 
-    fn limit_valid(&self, wanted: Setpoint, vehicle: &VehicleState, home_ned_m: &Vector3<f64>, dt_s: f64) -> Limited {
+    /// The zero-velocity hold when the vehicle's state is not known (a stale pose): slewed
+    /// from the last output, with no boundary logic (it would judge a position that is not
+    /// the vehicle's).
+    pub fn hold_blind(&mut self, dt_s: f64) -> Limited {
+        let dt = (dt_s.is_finite() && dt_s >= 0.0).then(|| dt_s.min(self.cfg.max_dt_s));
+        let mut out = self.forced_hold(dt);
+        out.flags.non_finite_input = false;
+        self.last = Some(out.setpoint);
+        out
+    }
+
+    fn limit_valid(&self, wanted: Setpoint, vehicle: &VehicleState, home_ned_m: &Vector3<f64>, dt_s: f64, climb: Climb) -> Limited {
         let mut flags = LimitFlags::default();
         let sp = self.speed_limits(wanted, &mut flags);
         let from = self.last.unwrap_or(Setpoint {
@@ -133,7 +158,7 @@ impl Envelope {
             yaw_rate_radps: vehicle.yaw_rate_radps(),
         });
         let sp = self.slew(from, sp, dt_s, &mut flags);
-        let sp = self.boundaries(sp, vehicle, home_ned_m, &mut flags);
+        let sp = self.boundaries(sp, vehicle, home_ned_m, climb, &mut flags);
         let sp = self.speed_limits(sp, &mut flags);
         Limited { setpoint: sp, flags }
     }
@@ -173,14 +198,17 @@ impl Envelope {
         Setpoint { v_ned_mps: v, yaw_rate_radps: w.x }
     }
 
-    fn boundaries(&self, sp: Setpoint, vehicle: &VehicleState, home_ned_m: &Vector3<f64>, flags: &mut LimitFlags) -> Setpoint {
+    fn boundaries(&self, sp: Setpoint, vehicle: &VehicleState, home_ned_m: &Vector3<f64>, climb: Climb, flags: &mut LimitFlags) -> Setpoint {
         let c = &self.cfg;
         let toward = |margin_m: f64| toward_boundary_limit_mps(margin_m, c.boundary_gain_per_s, c.max_accel_mps2);
         let mut v = sp.v_ned_mps;
 
         // Altitude above home; down is +z in NED.
         let alt_m = home_ned_m.z - vehicle.r_ned_m.z;
-        let max_down = toward(alt_m - c.min_altitude_m);
+        let max_down = match climb {
+            Climb::BackAboveFloor => toward(alt_m - c.min_altitude_m),
+            Climb::Never => toward(alt_m - c.min_altitude_m).max(0.0),
+        };
         if v.z > max_down + ACTED_EPS {
             v.z = max_down;
             flags.min_altitude = true;
@@ -402,9 +430,15 @@ mod tests {
         let at = env.limit(descend, &vehicle_at(Vector3::new(0.0, 0.0, -2.0)), home(), DT);
         assert!(at.setpoint.v_ned_mps.z <= 0.0 && at.flags.min_altitude);
         assert_eq!(at.setpoint.v_ned_mps.x, 1.0, "horizontal motion untouched");
-        // Below: climb (negative down), even when asked to hold.
-        let below = env.hold(&vehicle_at(Vector3::new(0.0, 0.0, -1.0)), home(), DT);
-        assert!(below.setpoint.v_ned_mps.z < 0.0 && below.flags.min_altitude && below.flags.hold);
+        // Below: a tracking command climbs back (negative down)...
+        let below = env.limit(descend, &vehicle_at(Vector3::new(0.0, 0.0, -1.0)), home(), DT);
+        assert!(below.setpoint.v_ned_mps.z < 0.0 && below.flags.min_altitude);
+        // ...but the hold never climbs: on the ground (or below the floor) it stays put.
+        for alt_m in [0.0, 1.0] {
+            let held = env.hold(&vehicle_at(Vector3::new(0.0, 0.0, -alt_m)), home(), DT);
+            assert_eq!(held.setpoint.v_ned_mps.z, 0.0, "hold at {alt_m} m must not climb");
+            assert!(held.flags.hold);
+        }
         // Just above: descent slowed on the braking curve.
         let near = env.limit(descend, &vehicle_at(Vector3::new(0.0, 0.0, -2.2)), home(), DT);
         assert!(near.setpoint.v_ned_mps.z > 0.0 && near.setpoint.v_ned_mps.z < 1.0);

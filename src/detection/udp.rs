@@ -68,16 +68,21 @@ impl UdpSource {
 
     /// One datagram: `Some(frame)` if it validates, `None` if it was dropped (counted).
     pub async fn recv_one(&mut self) -> std::io::Result<Option<Frame>> {
+        self.recv_one_with(unix_now_s).await
+    }
+
+    /// As `recv_one`, with the receipt time from `now()` (the runtime's clock), read when
+    /// the datagram is in.
+    pub async fn recv_one_with(&mut self, now: impl Fn() -> f64) -> std::io::Result<Option<Frame>> {
         let n = match self.socket.recv_from(&mut self.buf).await {
             Ok((n, _peer)) => n,
-            // ICMP port-unreachable from an earlier send shows up here on some systems.
             Err(e) if matches!(e.kind(), std::io::ErrorKind::ConnectionReset | std::io::ErrorKind::ConnectionRefused) => {
                 self.socket_errors += 1;
                 return Ok(None);
             }
             Err(e) => return Err(e),
         };
-        Ok(self.validator.datagram(&self.buf[..n], unix_now_s()).ok())
+        Ok(self.validator.datagram(&self.buf[..n], now()).ok())
     }
 
     /// The next datagram that validates.

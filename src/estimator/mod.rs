@@ -44,7 +44,7 @@ use nalgebra::{Rotation3, SMatrix, SVector, Vector3};
 use crate::geometry::Frame;
 
 pub use config::EstimatorConfig;
-pub use tracker::{Counters, EstimatorError, Fusion, Innovation, ResetReason, StepInputs, StepReport, TargetEstimator};
+pub use tracker::{BoxGate, Counters, EstimatorError, Fusion, Innovation, ResetReason, StepInputs, StepReport, TargetEstimator};
 
 /// Number of states.
 pub const N_X: usize = 9;

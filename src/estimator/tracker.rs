@@ -16,7 +16,7 @@ use super::target::{
     context, derolled_extents, image_roll_rad, initial_features, position_jacobian, BoxMeasurement, CameraMotion,
     FullMeasurement, MeasurementContext, ShapeGeometry, TargetProcess, BOX_IDX, RC_IDX, Z_ROWS,
 };
-use super::ukf::{Belief, Prediction, Ukf, UkfError};
+use super::ukf::{Belief, MeasurementPrediction, Prediction, Ukf, UkfError};
 use super::{Estimate, StateCovariance, StateVector, N_SIGMA, N_X};
 use crate::camera::{BoxPx, Intrinsics};
 use crate::config::{ConfigError, Validate};
@@ -173,6 +173,29 @@ struct Advance {
     q_at_ceiling: usize,
 }
 
+/// One prediction of the box rows, against which candidate boxes are judged
+/// (`TargetEstimator::gate`). Borrowing the estimator, it cannot outlive a step.
+pub struct BoxGate<'a> {
+    est: &'a TargetEstimator,
+    track: Track,
+    pose: Pose,
+    x_pred: StateVector,
+    mp: MeasurementPrediction<N_X, 3>,
+}
+
+impl BoxGate<'_> {
+    /// The NIS `box` would have (three box rows, with its own measurement noise); `None` if
+    /// the box is malformed or cannot be mapped into the estimator frame.
+    pub fn nis(&self, bbox: &BoxPx) -> Option<f64> {
+        if !bbox.is_well_formed() {
+            return None;
+        }
+        let m = self.est.box_measurement(&self.pose, bbox)?;
+        let R_box = self.est.box_noise(&self.track, &self.pose, &self.x_pred, &m);
+        self.mp.nis(&m.z, &R_box).ok()
+    }
+}
+
 /// The target estimator.
 #[derive(Debug, Clone)]
 pub struct TargetEstimator {
@@ -266,22 +289,28 @@ impl TargetEstimator {
     }
 
     /// The NIS of a candidate box against the prediction at `t_s` (three box rows), without
-    /// changing anything; `None` when not tracking or when the inputs are unusable.
+    /// changing anything; `None` when not tracking or when the inputs are unusable. To judge
+    /// several boxes of one frame, use `gate` (one prediction for all of them).
     pub fn box_nis(&self, t_s: f64, vehicle: &VehicleState, bbox: &BoxPx) -> Option<f64> {
         self.check_inputs(t_s, vehicle, Some(bbox)).ok()?;
+        self.gate(t_s, vehicle)?.nis(bbox)
+    }
+
+    /// The prediction at `t_s` from `vehicle`, ready to judge any number of candidate boxes
+    /// (`BoxGate::nis`) at the cost of one predict; `None` when not tracking or when the
+    /// inputs are unusable.
+    pub fn gate(&self, t_s: f64, vehicle: &VehicleState) -> Option<BoxGate<'_>> {
+        self.check_inputs(t_s, vehicle, None).ok()?;
         let track = self.track?;
-        let dt_s = t_s - track.pose.t_s;
-        if dt_s > self.cfg.max_dt_s {
+        if t_s - track.pose.t_s > self.cfg.max_dt_s {
             return None;
         }
         let pose = self.pose(t_s, vehicle);
-        let m = self.box_measurement(&pose, bbox)?;
         let q = self.adaptive.status();
         let (pred, _) = self.predict(&track, &pose, &q.q_diag).ok()?;
         let ctx = self.context(&pose, track.heading_rad);
         let mp = self.ukf.predict_measurement(&pred.belief, &FullMeasurement(&ctx)).ok()?;
-        let R_box = self.box_noise(&track, &pose, &pred.belief.x, &m);
-        mp.rows(BOX_IDX).nis(&m.z, &R_box).ok()
+        Some(BoxGate { est: self, track, pose, x_pred: pred.belief.x, mp: mp.rows(BOX_IDX) })
     }
 
     /// The box rows' noise: the detector's (`BoxMeasurement::r_diag`) plus, for the box model,

@@ -28,7 +28,7 @@ use mavlink::dialects::ardupilotmega::{
     MavState, MavType, PositionTargetTypemask, COMMAND_LONG_DATA, HEARTBEAT_DATA,
     SET_ATTITUDE_TARGET_DATA, SET_POSITION_TARGET_LOCAL_NED_DATA, STATUSTEXT_DATA, TIMESYNC_DATA,
 };
-use nalgebra::Vector3;
+use nalgebra::{UnitQuaternion, Vector3};
 
 use super::flavour::{Autopilot, ModeRequest};
 use crate::controller::Setpoint;
@@ -135,6 +135,31 @@ pub fn body_rate_setpoint(
         target_component: target.component,
         type_mask: AttitudeTargetTypemask::from_bits_retain(BODY_RATES_MASK),
     }))
+}
+
+/// `type_mask` for an attitude + thrust setpoint: the three body rates ignored.
+pub const ATTITUDE_ONLY_MASK: u8 = 1 | 2 | 4;
+
+/// SET_ATTITUDE_TARGET with attitude `q_nb` (body → NED) and `thrust`, body rates ignored:
+/// what the core sends to level the vehicle when it cannot close a rate loop.
+pub fn attitude_setpoint(target: Target, time_boot_ms: u32, q_nb: &UnitQuaternion<f64>, thrust: f64) -> Result<MavMessage, NonFinite> {
+    let q = q_nb.quaternion();
+    Ok(MavMessage::SET_ATTITUDE_TARGET(SET_ATTITUDE_TARGET_DATA {
+        time_boot_ms,
+        q: [finite_f32("q.w", q.w)?, finite_f32("q.x", q.i)?, finite_f32("q.y", q.j)?, finite_f32("q.z", q.k)?],
+        body_roll_rate: 0.0,
+        body_pitch_rate: 0.0,
+        body_yaw_rate: 0.0,
+        thrust: finite_f32("thrust", thrust)?,
+        target_system: target.system,
+        target_component: target.component,
+        type_mask: AttitudeTargetTypemask::from_bits_retain(ATTITUDE_ONLY_MASK),
+    }))
+}
+
+/// MAV_CMD_REQUEST_MESSAGE for `message_id` (e.g. HOME_POSITION), to the requester.
+pub fn request_message(target: Target, message_id: u32) -> MavMessage {
+    command_long(target, MavCmd::MAV_CMD_REQUEST_MESSAGE, [message_id as f32, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])
 }
 
 /// COMMAND_LONG with `params` = param1..param7 and confirmation 0.

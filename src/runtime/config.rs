@@ -160,6 +160,18 @@ pub struct RuntimeConfig {
     pub mode: CommandMode,
     /// Run everything but send no setpoint and no mode command (they go to the tlog only).
     pub dry_run: bool,
+    /// The newest attitude and position samples older than this (s) mean no pose: no
+    /// tracking setpoint, velocity mode holds, body-rate mode levels. Default 0.3 (15
+    /// samples at 50 Hz; the autopilots stream 30–50 Hz).
+    pub pose_max_age_s: f64,
+    /// Candidate boxes considered per frame (the first ones; the rest are counted and
+    /// dropped), so a frame's cost is bounded. Default 32.
+    pub max_boxes_per_frame: usize,
+    /// The telemetry rate is measured over this window (s). Default 2.
+    pub telemetry_check_s: f64,
+    /// Below this fraction of `[link] telemetry_rate_hz`, the streams are asked for again.
+    /// Default 0.5.
+    pub telemetry_min_fraction: f64,
 }
 
 impl Default for RuntimeConfig {
@@ -178,6 +190,10 @@ impl Default for RuntimeConfig {
             mode_attempts: 3,
             mode: CommandMode::Velocity,
             dry_run: false,
+            pose_max_age_s: 0.3,
+            max_boxes_per_frame: 32,
+            telemetry_check_s: 2.0,
+            telemetry_min_fraction: 0.5,
         }
     }
 }
@@ -204,6 +220,15 @@ impl Validate for RuntimeConfig {
                 format!("must be in [1, 10], got {}", self.mode_attempts),
             ));
         }
+        ConfigError::in_range(key, "pose_max_age_s", self.pose_max_age_s, period, 5.0)?;
+        if !(1..=1000).contains(&self.max_boxes_per_frame) {
+            return Err(ConfigError::new(
+                ConfigError::key(key, "max_boxes_per_frame"),
+                format!("must be in [1, 1000], got {}", self.max_boxes_per_frame),
+            ));
+        }
+        ConfigError::in_range(key, "telemetry_check_s", self.telemetry_check_s, 0.5, 60.0)?;
+        ConfigError::in_range(key, "telemetry_min_fraction", self.telemetry_min_fraction, 0.0, 1.0)?;
         Ok(())
     }
 }

@@ -1,49 +1,40 @@
-//! The live loop: one tokio task that moves data between the autopilot link, the detection
-//! source, the supervisor, the estimator/controller and the tlog.
+//! The live driver: sockets, signals and the tlog around the flight core.
 //!
-//! Owns: the select loop, the tick (control rate, `MissedTickBehavior::Skip`), the heartbeat
-//! (1 Hz, which also flushes the tlog), the conversion of supervisor actions into MAVLink
-//! frames, and the counters in `Summary`. The link is `link::connection` (transport, inbound
-//! policy: only our autopilot, signing), the detections are `detection` (UDP source or the
-//! camera's CAMERA_TRACKING_IMAGE_STATUS through the same `Validator`), the flight record is
-//! `tlog::TlogWriter` with `tlog::records`. Must never: decide when to command (the
-//! supervisor does), compute a setpoint other than through the controller and the envelope
-//! (the latched proof of life is the exact zero), or send a non-finite number.
+//! Owns: the tokio select loop (tick-first: the control tick and the heartbeat are polled
+//! before the sockets), the core's clock (`CoreClock`: monotonic, offset to read as UNIX time
+//! at start), turning link frames and detection datagrams into `flight::Event`s and the
+//! core's `flight::Action`s into MAVLink frames and tlog records, TIMESYNC requests, and the
+//! counters in `Summary`. The link is `link::connection` (transport, inbound policy: only our
+//! autopilot, signing), the detections are `detection` (UDP source or the camera's
+//! CAMERA_TRACKING_IMAGE_STATUS through the same `Validator`), the flight record is
+//! `tlog::TlogWriter` with `tlog::records`. Must never: decide anything the core decides
+//! (when to command, what, from which pose or estimate), read the wall clock for anything
+//! but the origin of the core's clock, or send a non-finite number.
 //!
-//! Time: data (telemetry receipt, capture times, estimator steps, tlog) is on the companion
-//! wall clock, `link::connection::unix_now_s()`, the clock of the detector's `t` and of io's
-//! receipt stamps. The supervisor's timers run on a monotonic clock (seconds since start), so
-//! a wall-clock step can neither freeze the link timeout nor fire it early.
-//!
-//! Estimation between boxes: the filter proper steps only at box capture times (in order);
-//! a "shadow" copy of it is advanced to every setpoint's send time (prediction plus the
-//! camera position), and re-cloned from the filter after each box. The controller always acts
-//! on the shadow, i.e. on the estimate at the time the setpoint is sent.
+//! Every time handed to the core, and every tlog timestamp, is the core's clock; a step of
+//! the wall clock after start changes nothing here.
 
 use std::future::Future;
 use std::net::SocketAddr;
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
-use nalgebra::Vector3;
 use tokio::time::MissedTickBehavior;
 
-use super::config::{CommandMode, RunConfig};
-use super::supervisor::{Action, Actions, Command, Engagement, Event, ModeGoal, Phase, Status, Supervisor, VehicleMode};
+use mavlink::MessageData;
+
+use super::config::RunConfig;
+use super::supervisor::{Command, Engagement, ModeGoal, Phase};
 use crate::config::ConfigError;
-use crate::controller::body_rate::{BodyRateLoop, ThrustSemantics};
-use crate::controller::{Envelope, Ibvs, Setpoint};
-use crate::detection::select::Selector;
 use crate::detection::udp::UdpSource;
 use crate::detection::{DetectionCounters, DetectionSource, Frame as DetFrame, Validator};
-use crate::estimator::{Fusion, TargetEstimator};
-use crate::geometry::VehicleState;
-use crate::link::connection::{self, unix_now_s, unix_now_us, unix_us_to_s, LinkError, LinkRx, LinkTx, Verdict};
-use crate::link::dialect::{self as apm, MavMessage, CAMERA_TRACKING_IMAGE_STATUS_DATA};
-use crate::link::flavour::{Autopilot, ModeRequest};
-use crate::link::messages::{self, Target};
-use crate::link::vehicle::{StreamRates, VehicleConfig, VehicleTracker};
-use crate::tlog::records::{FusionCode, Recorder};
+use crate::flight::{Action, CoreConfig, Event, FlightCore, SetpointOut};
+use crate::link::connection::{self, unix_now_us, unix_us_to_s, LinkError, LinkRx, LinkTx, Verdict};
+use crate::link::dialect::{self as apm, MavMessage, CAMERA_TRACKING_IMAGE_STATUS_DATA, HOME_POSITION_DATA};
+use crate::link::flavour::ModeRequest;
+use crate::link::messages;
+use crate::link::vehicle::StreamRates;
+use crate::tlog::records::Recorder;
 use crate::tlog::{TlogError, TlogWriter};
 
 /// Why `run` could not start or had to stop.
@@ -142,8 +133,17 @@ pub struct Summary {
     pub mode_requests_dry_run: u64,
     /// Sends that found no peer yet or a transiently refused socket (counted, not fatal).
     pub send_transient_errors: u64,
-    /// Setpoints replaced by the hold because tracking had no estimate or pose.
+    /// Tracking setpoints replaced by the hold (no pose, no home, no estimate, a fault).
     pub track_fell_back_to_hold: u64,
+    /// Setpoints sent while the pose was stale (holds, or levels in body-rate mode).
+    pub stale_pose_setpoints: u64,
+    /// Controller faults (each one a hold, said to the GCS).
+    pub controller_faults: u64,
+    /// Telemetry stream requests made (at identification, after a link loss or a reboot,
+    /// and whenever the measured rate fell short).
+    pub stream_requests: u64,
+    /// Candidate boxes beyond `[runtime] max_boxes_per_frame` (not considered).
+    pub boxes_capped: u64,
     /// Setpoints that came out non-finite (replaced by the hold; should stay 0).
     pub non_finite_setpoints: u64,
     /// Frames dropped for signing (unsigned when required, or a bad signature).
@@ -160,7 +160,8 @@ pub struct Summary {
     pub detection_datagrams: u64,
     /// Of those, frames that passed validation (each has a `DET_TIME` record).
     pub detection_frames: u64,
-    /// Frames in which a box was selected (each has a CAMERA_TRACKING_IMAGE_STATUS record).
+    /// Frames in which a box was offered to the estimator (each has a
+    /// CAMERA_TRACKING_IMAGE_STATUS record).
     pub detection_selected: u64,
     pub detection_dropped: u64,
     /// Frames with boxes but no pose at their capture time.
@@ -239,11 +240,11 @@ enum Detections {
 }
 
 impl Detections {
-    /// The next datagram: `Some(frame)` if it validated. Cancel-safe; never completes for
-    /// the camera source.
-    async fn recv(&mut self) -> std::io::Result<Option<DetFrame>> {
+    /// The next datagram, validated at the core's time `now()`: `Some(frame)` if it passed.
+    /// Cancel-safe; never completes for the camera source.
+    async fn recv(&mut self, now: impl Fn() -> f64) -> std::io::Result<Option<DetFrame>> {
         match self {
-            Detections::Udp(s) => s.recv_one().await,
+            Detections::Udp(s) => s.recv_one_with(now).await,
             Detections::Camera(_) => std::future::pending().await,
         }
     }
@@ -263,36 +264,46 @@ impl Detections {
     }
 }
 
+/// The core's clock: monotonic (`Instant`), offset to read as UNIX time at start.
+#[derive(Debug, Clone, Copy)]
+struct CoreClock {
+    t0: Instant,
+    start_unix_us: u64,
+}
+
+impl CoreClock {
+    fn start() -> Self {
+        Self { t0: Instant::now(), start_unix_us: unix_now_us() }
+    }
+
+    fn now_us(&self) -> u64 {
+        self.start_unix_us + self.t0.elapsed().as_micros() as u64
+    }
+
+    fn now_s(&self) -> f64 {
+        unix_us_to_s(self.now_us())
+    }
+
+    fn boot_ms(&self) -> u32 {
+        self.t0.elapsed().as_millis() as u32
+    }
+}
+
 struct Live {
     cfg: RunConfig,
-    /// The supervisor's monotonic clock starts here.
-    t0: Instant,
+    clock: CoreClock,
     rx: LinkRx,
     tx: LinkTx,
     detections: Detections,
     tlog: Option<TlogWriter>,
     records: Recorder,
-    sup: Supervisor,
-    tracker: VehicleTracker,
-    estimator: TargetEstimator,
-    shadow: Option<TargetEstimator>,
-    ibvs: Ibvs,
-    envelope: Envelope,
-    /// Built once the flavour (hence the thrust semantics) is known.
-    body_rate: Option<BodyRateLoop>,
-    selector: Selector,
-    autopilot: Option<Autopilot>,
-    warned_unsupported: bool,
-    stream_requests_left: u8,
-    last_command_unix_s: Option<f64>,
+    core: FlightCore,
     summary: Summary,
 }
 
 impl Live {
     async fn open(cfg: RunConfig) -> Result<Live, RunError> {
-        let estimator = TargetEstimator::new(cfg.estimator, cfg.camera.intrinsics, cfg.camera.mount.mount())?;
-        let ibvs = Ibvs::new(cfg.controller)?;
-        let envelope = Envelope::new(cfg.envelope)?;
+        let core = FlightCore::new(CoreConfig::from_run(&cfg))?;
         let (rx, tx) = connection::open(&cfg.link, &cfg.autopilot, &cfg.security).await?;
         let detections = match cfg.detection.source {
             DetectionSource::Udp => Detections::Udp(
@@ -302,38 +313,25 @@ impl Live {
             ),
             DetectionSource::Camera => Detections::Camera(Validator::new(cfg.detection.clone(), &cfg.camera.intrinsics)),
         };
-        let start_us = unix_now_us();
-        let tlog_path = cfg.tlog.resolve(start_us as f64 * 1e-6);
+        let clock = CoreClock::start();
+        let tlog_path = cfg.tlog.resolve(clock.start_unix_us as f64 * 1e-6);
         let tlog = tlog_path.as_ref().map(create_tlog).transpose()?;
-        let forced = cfg.autopilot.forced();
-        let mut live = Live {
-            sup: Supervisor::new(cfg.runtime),
-            tracker: VehicleTracker::new(VehicleConfig::default()).with_autopilot_override(forced),
-            t0: Instant::now(),
+        Ok(Live {
+            clock,
             rx,
             tx,
             detections,
             tlog,
-            records: Recorder::new(start_us),
-            estimator,
-            shadow: None,
-            ibvs,
-            envelope,
-            body_rate: None,
-            selector: Selector::new(cfg.estimator.nis_gate_box),
-            autopilot: None,
-            warned_unsupported: false,
-            stream_requests_left: 3,
-            last_command_unix_s: None,
+            records: Recorder::new(clock.start_unix_us),
+            core,
             summary: Summary { tlog_path, ..Summary::default() },
             cfg,
-        };
-        if let Some(a) = forced {
-            live.set_autopilot(a)?;
-        }
-        Ok(live)
+        })
     }
 
+    /// The loop. Tick-first: the control tick and the heartbeat are polled before the
+    /// sockets on every turn, and each socket branch handles one datagram (whose work the
+    /// core bounds), so no input rate can starve the setpoint stream.
     async fn run(mut self, shutdown: impl Future<Output = ()> + Send) -> Result<Summary, RunError> {
         let period = Duration::from_secs_f64(1.0 / self.cfg.runtime.control_rate_hz);
         let mut tick = tokio::time::interval(period);
@@ -349,42 +347,46 @@ impl Live {
         }
         tracing::info!(link = %self.cfg.link.url, dry_run = self.cfg.runtime.dry_run,
             tlog = ?self.summary.tlog_path, "boxtrack run started");
-        loop {
+        let clock = self.clock;
+        let failure = loop {
             tokio::select! {
                 biased;
-                _ = &mut shutdown => break,
-                v = self.rx.recv_verdict() => self.on_verdict(v?).await?,
-                f = self.detections.recv() => match f {
-                    Ok(Some(frame)) => self.on_detection_frame(frame).await?,
-                    Ok(None) => {}
-                    Err(e) => tracing::warn!("detection socket: {e}"),
-                },
-                _ = tick.tick() => self.on_tick().await?,
+                _ = &mut shutdown => break None,
+                _ = tick.tick() => self.feed(Event::Tick, None).await?,
                 _ = heartbeat.tick() => {
                     self.send_heartbeat().await?;
                     self.tlog_tick();
                 }
+                v = self.rx.recv_verdict() => match v {
+                    Ok(v) => self.on_verdict(v).await?,
+                    Err(e) => break Some(e),
+                },
+                f = self.detections.recv(|| clock.now_s()) => match f {
+                    Ok(Some(frame)) => self.on_detection_frame(frame).await?,
+                    Ok(None) => {}
+                    Err(e) => tracing::warn!("detection socket: {e}"),
+                },
             }
+        };
+        if let Some(e) = failure {
+            // The transport failed: the core latches link loss (recorded, said) before the
+            // run ends with the error.
+            self.feed(Event::LinkDown, None).await.ok();
+            self.finish().ok();
+            return Err(e.into());
         }
-        let now = self.mono_s();
-        let actions = self.sup.handle(now, Event::Shutdown);
-        self.perform(actions, None).await?;
+        // Bounded: every send below has the link's write timeout.
+        self.feed(Event::Shutdown, None).await?;
         self.finish()
     }
 
-    fn mono_s(&self) -> f64 {
-        self.t0.elapsed().as_secs_f64()
-    }
-
-    fn boot_ms(&self) -> u32 {
-        self.t0.elapsed().as_millis() as u32
-    }
-
-    fn finish(mut self) -> Result<Summary, RunError> {
+    fn finish(&mut self) -> Result<Summary, RunError> {
         if let Some(w) = self.tlog.take() {
             self.summary.records = w.finish()?.records;
         }
         let rx = self.rx.counters();
+        let c = self.core.counters();
+        let t = self.core.target().counters();
         let s = &mut self.summary;
         s.frames_in = rx.inbound.accepted
             + rx.inbound.unsigned_rejected
@@ -401,30 +403,35 @@ impl Live {
         let d = self.detections.counters();
         s.detection_dropped = d.total_frames_dropped();
         s.detection_datagrams = d.frames_ok + s.detection_dropped;
-        s.final_phase = Some(self.sup.phase());
-        s.final_engagement = Some(self.sup.engagement());
+        s.detection_no_pose = c.detection_no_pose;
+        s.detection_selected = t.offered;
+        s.boxes_fused = t.fused;
+        s.boxes_rejected = t.rejected;
+        s.boxes_capped = t.boxes_capped;
+        s.estimates_recorded = c.estimates_recorded;
+        s.track_fell_back_to_hold = c.track_fell_back_to_hold;
+        s.non_finite_setpoints += c.non_finite_setpoints;
+        s.stale_pose_setpoints = c.stale_pose_setpoints;
+        s.controller_faults = c.controller_faults;
+        s.stream_requests = c.stream_requests;
+        s.final_phase = Some(self.core.phase());
+        s.final_engagement = Some(self.core.engagement());
         tracing::info!(summary = ?SummaryLine(s), "boxtrack run stopped");
-        Ok(self.summary)
+        Ok(s.clone())
     }
 
     // ---- inbound ------------------------------------------------------------------------
 
     async fn on_verdict(&mut self, v: Verdict) -> Result<(), RunError> {
-        self.record_frame(v.t_unix_us, v.frame.bytes());
+        let now_us = self.clock.now_us();
+        self.record_frame(now_us, v.frame.bytes());
         // Rejections are counted by the inbound filter (read in `finish`).
         let Ok(a) = v.outcome else { return Ok(()) };
-        let t = unix_us_to_s(v.t_unix_us);
         match &a.msg {
             MavMessage::CAMERA_TRACKING_IMAGE_STATUS(s) if self.is_our_camera(a.header.component_id) => {
-                self.on_camera_status(s, t).await
+                self.on_camera_status(s, unix_us_to_s(now_us)).await
             }
-            msg if a.from_autopilot => {
-                self.tracker.handle(t, msg);
-                match msg {
-                    MavMessage::HEARTBEAT(h) => self.on_autopilot_heartbeat(h.custom_mode).await,
-                    _ => Ok(()),
-                }
-            }
+            msg if a.from_autopilot => self.feed_at(now_us, Event::Autopilot(msg), None).await,
             _ => {
                 self.summary.rejected_foreign += 1;
                 Ok(())
@@ -445,162 +452,72 @@ impl Live {
         }
     }
 
-    async fn on_autopilot_heartbeat(&mut self, custom_mode: u32) -> Result<(), RunError> {
-        let Some(autopilot) = self.tracker.heartbeat().and_then(|h| h.autopilot) else {
-            if !self.warned_unsupported {
-                self.warned_unsupported = true;
-                tracing::warn!("the autopilot is neither PX4 nor ArduPilot: set [autopilot] flavour; not commanding");
-            }
-            return Ok(());
-        };
-        if self.autopilot != Some(autopilot) {
-            self.set_autopilot(autopilot)?;
-        }
-        let armed = self.tracker.armed();
-        let now = self.mono_s();
-        let actions = self.sup.handle(now, Event::Heartbeat { mode: vehicle_mode(autopilot, custom_mode), armed });
-        self.perform(actions, None).await
-    }
-
-    /// The flavour is known: it fixes the mode encoding and the body-rate thrust semantics.
-    fn set_autopilot(&mut self, autopilot: Autopilot) -> Result<(), RunError> {
-        tracing::info!(?autopilot, system = ?self.tx.target().map(|t| t.system), "autopilot");
-        self.autopilot = Some(autopilot);
-        self.body_rate = Some(BodyRateLoop::new(self.cfg.body_rate, self.thrust_semantics())?);
-        Ok(())
-    }
-
-    /// The configured thrust semantics, else the flavour's (PX4 normalised, ArduPilot climb rate).
-    fn thrust_semantics(&self) -> ThrustSemantics {
-        self.cfg.body_rate.thrust.unwrap_or(match self.autopilot {
-            Some(Autopilot::ArduPilot) => ThrustSemantics::ClimbRate,
-            _ => ThrustSemantics::Normalised,
-        })
-    }
-
     async fn on_detection_frame(&mut self, frame: DetFrame) -> Result<(), RunError> {
         self.summary.detection_frames += 1;
-        let t = frame.t_capture_unix_s;
-        let pose = self.tracker.state_at(t);
-        let selected = match (&pose, frame.boxes.is_empty()) {
-            (Some(pose), false) => {
-                let est = &self.estimator;
-                if est.estimate().is_some() {
-                    self.selector.select_gated(&frame, |b| est.box_nis(t, pose, b))
-                } else {
-                    self.selector.select_initial(&frame)
-                }
-            }
-            _ => None,
-        };
-        let i = &self.cfg.camera.intrinsics;
-        let (w, h) = (i.width_px as f64, i.height_px as f64);
-        for m in self.records.detection(&frame, selected.map(|s| s.index), w, h) {
-            self.record_only(&m);
-        }
-        let (Some(sel), Some(pose)) = (selected, pose) else {
-            if pose.is_none() && !frame.boxes.is_empty() {
-                self.summary.detection_no_pose += 1;
-            }
-            return Ok(());
-        };
-        self.summary.detection_selected += 1;
-        let bbox = frame.boxes[sel.index].bbox;
-        let (fused, code, nis) = match self.estimator.step(t, &pose, Some(&bbox)) {
-            Ok(r) => match r.fusion {
-                Fusion::Fused { nis } => (true, FusionCode::Fused, Some(nis)),
-                Fusion::Initialised { .. } => (true, FusionCode::Initialised, None),
-                Fusion::BoxRejected { nis } => (false, FusionCode::RejectedNis, Some(nis)),
-                Fusion::Reset { .. } => (false, FusionCode::Reset, None),
-                Fusion::Waiting | Fusion::CameraOnly => (false, FusionCode::Predicted, None),
-            },
-            Err(_) => (false, FusionCode::Error, None),
-        };
-        if let Some(est) = self.estimator.estimate() {
-            self.summary.estimates_recorded += 1;
-            for m in self.records.estimate((t * 1e6).round() as u64, &est, nis, code) {
-                self.record_only(&m);
-            }
-        }
-        if code == FusionCode::Reset {
-            let actions = self.sup.handle(self.mono_s(), Event::EstimatorLost);
-            self.perform(actions, None).await?;
-        }
-        if !fused {
-            self.summary.boxes_rejected += 1;
-            return Ok(());
-        }
-        self.summary.boxes_fused += 1;
-        self.shadow = Some(self.estimator.clone());
-        let actions = self.sup.handle(self.mono_s(), Event::Detection);
-        self.perform(actions, Some(frame.t_receipt_unix_s)).await
+        let receipt = frame.t_receipt_unix_s;
+        self.feed(Event::Detections(&frame), Some((&frame, receipt))).await
     }
 
-    // ---- the tick and actions -----------------------------------------------------------
+    // ---- the core -----------------------------------------------------------------------
 
-    async fn on_tick(&mut self) -> Result<(), RunError> {
-        let actions = self.sup.handle(self.mono_s(), Event::Tick);
-        self.perform(actions, None).await
+    async fn feed(&mut self, event: Event<'_>, frame: Option<(&DetFrame, f64)>) -> Result<(), RunError> {
+        let now_us = self.clock.now_us();
+        self.feed_at(now_us, event, frame).await
     }
 
-    /// Carries out the supervisor's actions; `box_receipt_unix_s` is set when a box
-    /// triggered them (for the latency).
-    async fn perform(&mut self, actions: Actions, box_receipt_unix_s: Option<f64>) -> Result<(), RunError> {
+    /// Hands one event to the core and carries out its actions; `frame` is the detection
+    /// frame the event carries (for its record and the latency).
+    async fn feed_at(&mut self, now_us: u64, event: Event<'_>, frame: Option<(&DetFrame, f64)>) -> Result<(), RunError> {
+        let actions = self.core.handle(now_us, event);
         for a in actions.iter() {
-            match a {
-                Action::SendSetpoint(cmd) => {
-                    let sent = self.send_setpoint(cmd).await?;
-                    if let (true, Some(t_rx)) = (sent, box_receipt_unix_s) {
-                        let us = ((unix_now_s() - t_rx) * 1e6).clamp(0.0, u32::MAX as f64) as u32;
+            match *a {
+                Action::Setpoint { out, cmd, box_triggered } => {
+                    let sent = self.send_setpoint(out, cmd).await?;
+                    if let (true, true, Some((_, t_rx))) = (sent, box_triggered, frame) {
+                        let us = ((self.clock.now_s() - t_rx) * 1e6).clamp(0.0, u32::MAX as f64) as u32;
                         self.summary.latency.record(us);
                     }
                 }
                 Action::RequestMode(goal) => self.request_mode(goal).await?,
-                Action::Status(s) => self.status(s).await?,
-                Action::ResetEstimator => {
-                    // Recorded so a replay resets at the same point of the stream.
-                    let marker = self.records.reset(unix_now_us());
+                Action::RequestStreams => self.request_streams().await?,
+                Action::RequestHome => self.request_home().await?,
+                Action::Status(s) => self.say(&s.to_string(), s.is_warning()).await?,
+                Action::Notice(n) => self.say(&n.to_string(), n.is_warning()).await?,
+                Action::RecordDetection { offered } => {
+                    if let Some((f, _)) = frame {
+                        let i = &self.cfg.camera.intrinsics;
+                        for m in self.records.detection(f, offered, i.width_px as f64, i.height_px as f64) {
+                            self.record_only(&m);
+                        }
+                    }
+                }
+                Action::RecordEstimate { t_us, est, nis, code } => {
+                    for m in self.records.estimate(t_us, &est, nis, code) {
+                        self.record_only(&m);
+                    }
+                }
+                Action::RecordReset => {
+                    let marker = self.records.reset(self.clock.now_us());
                     self.record_only(&marker);
-                    self.estimator.reset();
-                    self.selector.reset();
-                    self.shadow = None;
                 }
             }
         }
         Ok(())
     }
 
-    /// The vehicle now (interpolated or briefly extrapolated), else the newest.
-    fn vehicle_now(&self, now: f64) -> Option<VehicleState> {
-        self.tracker.state_at(now).or_else(|| self.tracker.latest().map(|(_, s)| s))
-    }
+    // ---- outbound -----------------------------------------------------------------------
 
-    /// The tracking setpoint from the shadow estimate advanced to `now`.
-    fn track_setpoint(&mut self, now: f64, vehicle: &VehicleState) -> Option<Setpoint> {
-        let shadow = self.shadow.as_mut()?;
-        shadow.step(now, vehicle, None).ok()?;
-        let est = shadow.estimate()?;
-        let out = self.ibvs.command(&est, vehicle);
-        out.setpoint.is_finite().then_some(out.setpoint)
-    }
-
-    /// Computes and sends one setpoint; returns whether it went out on the link.
-    async fn send_setpoint(&mut self, cmd: Command) -> Result<bool, RunError> {
+    /// Encodes and sends one setpoint; returns whether it went out on the link.
+    async fn send_setpoint(&mut self, out: SetpointOut, cmd: Command) -> Result<bool, RunError> {
         let Some(target) = self.tx.target() else { return Ok(false) };
-        let now = unix_now_s();
-        let dt = self.last_command_unix_s.map_or(1.0 / self.cfg.runtime.control_rate_hz, |t| (now - t).max(0.0));
-        self.last_command_unix_s = Some(now);
-        let vehicle = self.vehicle_now(now);
-        let sp = match (cmd, &vehicle) {
-            (Command::ProofOfLife, _) => Setpoint::HOLD,
-            (_, None) => {
-                // No pose yet: a plain zero-velocity hold is all that can be said.
-                self.summary.track_fell_back_to_hold += u64::from(cmd == Command::Track);
-                Setpoint::HOLD
+        let boot_ms = self.clock.boot_ms();
+        let msg = match out {
+            SetpointOut::Velocity(sp) => messages::velocity_setpoint(target, boot_ms, &sp),
+            SetpointOut::BodyRate { w_b_radps, thrust } => messages::body_rate_setpoint(target, boot_ms, &w_b_radps, thrust),
+            SetpointOut::Level { yaw_rad, thrust } => {
+                messages::attitude_setpoint(target, boot_ms, &crate::flight::level_attitude(yaw_rad), thrust)
             }
-            (_, Some(v)) => self.limited_setpoint(cmd, now, v, dt),
         };
-        let msg = self.setpoint_message(target, &sp, vehicle.as_ref(), dt);
         let Ok(msg) = msg else {
             self.summary.non_finite_setpoints += 1;
             return Ok(false);
@@ -619,53 +536,8 @@ impl Live {
         Ok(sent)
     }
 
-    /// Track or hold through the envelope; a non-finite result becomes the hold (counted).
-    fn limited_setpoint(&mut self, cmd: Command, now: f64, vehicle: &VehicleState, dt: f64) -> Setpoint {
-        let home = Vector3::zeros();
-        let wanted = match cmd {
-            Command::Track => self.track_setpoint(now, vehicle),
-            Command::Hold | Command::ProofOfLife => None,
-        };
-        if cmd == Command::Track && wanted.is_none() {
-            self.summary.track_fell_back_to_hold += 1;
-        }
-        let limited = match wanted {
-            Some(sp) => self.envelope.limit(sp, vehicle, home, dt),
-            None => self.envelope.hold(vehicle, home, dt),
-        };
-        if limited.setpoint.is_finite() {
-            limited.setpoint
-        } else {
-            self.summary.non_finite_setpoints += 1;
-            Setpoint::HOLD
-        }
-    }
-
-    fn setpoint_message(
-        &mut self,
-        target: Target,
-        sp: &Setpoint,
-        vehicle: Option<&VehicleState>,
-        dt: f64,
-    ) -> Result<MavMessage, messages::NonFinite> {
-        let boot_ms = self.boot_ms();
-        let hover_thrust = match self.thrust_semantics() {
-            ThrustSemantics::ClimbRate => 0.5,
-            ThrustSemantics::Normalised => self.cfg.body_rate.hover_thrust,
-        };
-        match (self.cfg.runtime.mode, vehicle, self.body_rate.as_mut()) {
-            (CommandMode::BodyRate, Some(v), Some(loop_)) => {
-                let out = loop_.command(sp, v, dt);
-                messages::body_rate_setpoint(target, boot_ms, &out.w_b_radps, out.thrust)
-            }
-            // Without attitude there is no rate loop: ask for level, altitude-holding.
-            (CommandMode::BodyRate, _, _) => messages::body_rate_setpoint(target, boot_ms, &Vector3::zeros(), hover_thrust),
-            (CommandMode::Velocity, _, _) => messages::velocity_setpoint(target, boot_ms, sp),
-        }
-    }
-
     async fn request_mode(&mut self, goal: ModeGoal) -> Result<(), RunError> {
-        let (Some(target), Some(autopilot)) = (self.tx.target(), self.autopilot) else { return Ok(()) };
+        let (Some(target), Some(autopilot)) = (self.tx.target(), self.core.autopilot()) else { return Ok(()) };
         let req = match goal {
             ModeGoal::Guided => ModeRequest::Commandable,
             ModeGoal::Land => ModeRequest::Land,
@@ -684,23 +556,40 @@ impl Live {
         Ok(())
     }
 
-    async fn status(&mut self, s: Status) -> Result<(), RunError> {
-        if matches!(s, Status::Engaged | Status::Rearmed) {
-            // A handover: the first setpoints slew from the vehicle's own velocity and yaw.
-            self.envelope.reset();
-            if let Some(b) = &mut self.body_rate {
-                b.reset();
-            }
+    async fn request_streams(&mut self) -> Result<(), RunError> {
+        let Some(target) = self.tx.target() else { return Ok(()) };
+        let hz = self.cfg.link.telemetry_rate_hz;
+        let rates = StreamRates { attitude_hz: hz, position_hz: hz };
+        for m in crate::link::vehicle::stream_request_messages(target, &rates) {
+            self.send_or_record(&m).await?;
         }
-        let text = s.to_string();
-        let severity = if s.is_warning() {
+        Ok(())
+    }
+
+    async fn request_home(&mut self) -> Result<(), RunError> {
+        let Some(target) = self.tx.target() else { return Ok(()) };
+        self.send_or_record(&messages::request_message(target, HOME_POSITION_DATA::ID)).await
+    }
+
+    /// A request to the autopilot: sent and recorded, or in a dry run (which sends nothing
+    /// but heartbeats) only recorded.
+    async fn send_or_record(&mut self, msg: &MavMessage) -> Result<(), RunError> {
+        if self.cfg.runtime.dry_run {
+            self.record_only(msg);
+            return Ok(());
+        }
+        self.send(msg).await.map(|_| ())
+    }
+
+    async fn say(&mut self, text: &str, warning: bool) -> Result<(), RunError> {
+        let severity = if warning {
             tracing::warn!("{text}");
             apm::MavSeverity::MAV_SEVERITY_WARNING
         } else {
             tracing::info!("{text}");
             apm::MavSeverity::MAV_SEVERITY_INFO
         };
-        let msg = messages::statustext(severity, &text);
+        let msg = messages::statustext(severity, text);
         if self.cfg.runtime.dry_run {
             self.record_only(&msg);
             return Ok(());
@@ -708,33 +597,24 @@ impl Live {
         self.send(&msg).await.map(|_| ())
     }
 
+    /// The heartbeat, and a TIMESYNC request with it (its reply maps the autopilot's boot
+    /// clock onto ours; `link::vehicle::BootClock`).
     async fn send_heartbeat(&mut self) -> Result<(), RunError> {
         if self.send(&messages::heartbeat()).await? {
             self.summary.heartbeats_sent += 1;
         }
-        // Stream requests with the first heartbeats after the autopilot is known (a few
-        // times: they are cheap and a lost COMMAND_LONG would leave us without telemetry).
-        let hz = self.cfg.link.telemetry_rate_hz;
-        if let Some(target) = self.tx.target() {
-            if self.stream_requests_left > 0 && hz > 0.0 && !self.cfg.runtime.dry_run {
-                self.stream_requests_left -= 1;
-                let rates = StreamRates { attitude_hz: hz, position_hz: hz };
-                for m in crate::link::vehicle::stream_request_messages(target, &rates) {
-                    self.send(&m).await?;
-                }
-            }
+        if self.tx.target().is_some() {
+            self.send_or_record(&messages::timesync_request(self.clock.now_us())).await?;
         }
         Ok(())
     }
 
-    // ---- outbound -----------------------------------------------------------------------
-
     /// Sends one frame and records it; `Ok(false)` if the link had nobody to send to yet
-    /// (transient, counted). Other link errors end the run.
+    /// or the write timed out (transient, counted). Other link errors end the run.
     async fn send(&mut self, msg: &MavMessage) -> Result<bool, RunError> {
         match self.tx.send(msg).await {
             Ok(sent) => {
-                self.record_frame(sent.t_unix_us, sent.frame.bytes());
+                self.record_frame(self.clock.now_us(), sent.frame.bytes());
                 Ok(true)
             }
             Err(e) if e.is_transient() => {
@@ -748,14 +628,15 @@ impl Live {
     /// A frame that goes to the tlog only (our records; what a dry run would have sent).
     fn record_only(&mut self, msg: &MavMessage) {
         let system = self.tx.system_id();
+        let now_us = self.clock.now_us();
         let Some(w) = &mut self.tlog else { return };
-        let r = w.write_record(unix_now_us(), system, msg).map(|_| ());
+        let r = w.write_record(now_us, system, msg).map(|_| ());
         self.tlog_result(r);
     }
 
-    fn record_frame(&mut self, t_unix_us: u64, bytes: &[u8]) {
+    fn record_frame(&mut self, t_us: u64, bytes: &[u8]) {
         let Some(w) = &mut self.tlog else { return };
-        let r = w.write_frame(t_unix_us, bytes);
+        let r = w.write_frame(t_us, bytes);
         self.tlog_result(r);
     }
 
@@ -781,18 +662,6 @@ fn create_tlog(path: &PathBuf) -> Result<TlogWriter, RunError> {
         TlogError::Io { path, source } if source.kind() == std::io::ErrorKind::AlreadyExists => RunError::TlogExists(path),
         e => RunError::Tlog(e),
     })
-}
-
-fn vehicle_mode(autopilot: Autopilot, custom_mode: u32) -> VehicleMode {
-    if autopilot.is_commandable(custom_mode) {
-        VehicleMode::Guided
-    } else if custom_mode == autopilot.custom_mode_for(ModeRequest::Land) {
-        VehicleMode::Land
-    } else if custom_mode == autopilot.custom_mode_for(ModeRequest::Rtl) {
-        VehicleMode::Return
-    } else {
-        VehicleMode::Other(custom_mode)
-    }
 }
 
 /// A compact one-line rendering of the summary for the log.

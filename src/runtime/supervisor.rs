@@ -12,7 +12,11 @@
 //!   accepts offboard (autopilots ignore setpoints outside that mode); once it is, they fly.
 //! - A mode change away from offboard/GUIDED while engaged (or while boxtrack's own mode
 //!   request is pending) is a pilot override: commanding stops at that event and latches off.
-//! - Link loss (no autopilot heartbeat for `link_timeout_s`) latches off as well.
+//! - Link loss (no autopilot heartbeat for `link_timeout_s`, or `Event::LinkDown` from a
+//!   failed transport) latches off as well.
+//! - A vehicle already in offboard/GUIDED at the first heartbeat (boxtrack restarted in
+//!   flight) latches off too (`Latch::StartedInGuided`): control is handed over only by an
+//!   operator's edge into that mode, exactly as after a link loss.
 //! - A latch is released only by the operator: a heartbeat in offboard/GUIDED that follows a
 //!   heartbeat in another mode (an edge boxtrack did not request). Then boxtrack commands
 //!   again. It never sends a mode request after a latch.
@@ -127,6 +131,9 @@ pub enum Latch {
     LostAction,
     /// boxtrack is stopping.
     Shutdown,
+    /// The vehicle was already in offboard/GUIDED when boxtrack first heard it (a restart
+    /// mid-flight): only the operator's switch out and back hands control over.
+    StartedInGuided,
 }
 
 /// Engagement: whether setpoints flow and whether they fly the vehicle.
@@ -164,6 +171,8 @@ pub enum Event {
     Tick,
     /// The estimator could not produce a usable estimate from the boxes (reset by the driver).
     EstimatorLost,
+    /// The transport failed (a serial hangup): the link is lost now, not at the timeout.
+    LinkDown,
     /// SIGINT / SIGTERM.
     Shutdown,
 }
@@ -195,6 +204,7 @@ impl std::fmt::Display for Status {
             Status::Latched(Latch::LinkLost) => write!(f, "boxtrack: link lost, stopped"),
             Status::Latched(Latch::LostAction) => write!(f, "boxtrack: handed to autopilot, stopped"),
             Status::Latched(Latch::Shutdown) => write!(f, "boxtrack: stopped"),
+            Status::Latched(Latch::StartedInGuided) => write!(f, "boxtrack: found in offboard/GUIDED; re-select it"),
             Status::Rearmed => write!(f, "boxtrack: re-engaged by operator"),
             Status::EngageRequest { attempt, of } => write!(f, "boxtrack: requesting mode {attempt}/{of}"),
             Status::EngageGaveUp => write!(f, "boxtrack: mode request failed, gave up"),
@@ -351,6 +361,11 @@ impl Supervisor {
                     self.enter_lost(now_s, &mut out);
                 }
             }
+            Event::LinkDown => {
+                if self.phase != Phase::WaitingForLink {
+                    self.on_link_lost(&mut out);
+                }
+            }
             Event::Shutdown => self.on_shutdown(&mut out),
         }
         out
@@ -401,7 +416,13 @@ impl Supervisor {
             }
             Engagement::Standby | Engagement::GaveUp => {
                 if mode == VehicleMode::Guided {
-                    self.engage(now_s, Status::Engaged, out);
+                    if previous.is_some() {
+                        self.engage(now_s, Status::Engaged, out);
+                    } else {
+                        // The first heartbeat already shows offboard/GUIDED: someone else's
+                        // handover (or ours, before a crash). Not ours to take.
+                        self.latch(Latch::StartedInGuided, out);
+                    }
                 }
             }
             Engagement::Latched(Latch::Shutdown) => {}

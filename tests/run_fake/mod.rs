@@ -43,7 +43,15 @@ pub struct FakeConfig {
     pub telemetry_hz: f64,
     /// Answer DO_SET_MODE by switching (false: ACK DENIED, mode unchanged).
     pub accept_mode_requests: bool,
+    /// The operator switches to offboard/GUIDED once boxtrack's stream is live (after
+    /// `OPERATOR_ENGAGES_AFTER` setpoints), as a pilot handing over would.
+    pub operator_engages: bool,
+    /// Send HOME_POSITION (the takeoff point, the ground under the start) with each heartbeat.
+    pub home: bool,
 }
+
+/// Setpoints the fake's operator waits for before switching to offboard/GUIDED.
+pub const OPERATOR_ENGAGES_AFTER: usize = 5;
 
 impl FakeConfig {
     pub fn px4() -> Self {
@@ -56,6 +64,8 @@ impl FakeConfig {
             signing_key: None,
             telemetry_hz: 50.0,
             accept_mode_requests: true,
+            operator_engages: false,
+            home: true,
         }
     }
     pub fn ardupilot() -> Self {
@@ -108,6 +118,8 @@ pub struct State {
     pub yaw_rad: f64,
     pub yaw_rate_radps: f64,
     pub last_setpoint: Option<Instant>,
+    /// Whether the operator's handover (`FakeConfig::operator_engages`) has happened.
+    pub operator_engaged: bool,
 }
 
 impl State {
@@ -178,6 +190,7 @@ impl FakeAutopilot {
                 yaw_rad: 0.0,
                 yaw_rate_radps: 0.0,
                 last_setpoint: None,
+                operator_engaged: false,
             }),
             cfg,
             socket,
@@ -324,7 +337,17 @@ async fn heartbeats(inner: Arc<Inner>) {
     loop {
         tick.tick().await;
         send_heartbeat(&inner).await;
+        let on = inner.state.lock().unwrap().heartbeats_on;
+        if inner.cfg.home && on {
+            send(&inner, &home_position()).await;
+        }
     }
+}
+
+/// HOME_POSITION: the ground under the start point (NED origin), as a vehicle that took off
+/// from there reports it.
+pub fn home_position() -> MavMessage {
+    MavMessage::HOME_POSITION(apm::HOME_POSITION_DATA { x: 0.0, y: 0.0, z: 0.0, q: [1.0, 0.0, 0.0, 0.0], ..Default::default() })
 }
 
 fn time_boot_ms(inner: &Inner) -> u32 {
@@ -434,6 +457,16 @@ async fn handle_frame(inner: &Inner, raw: &MAVLinkV2MessageRaw) {
             set_mode(inner, m, true);
             send_heartbeat(inner).await;
         }
+    }
+    let handover = {
+        let mut s = inner.state.lock().unwrap();
+        let due = inner.cfg.operator_engages && !s.operator_engaged && s.count(is_setpoint) >= OPERATOR_ENGAGES_AFTER;
+        s.operator_engaged |= due;
+        due
+    };
+    if handover {
+        set_mode(inner, inner.cfg.offboard_mode(), false);
+        send_heartbeat(inner).await;
     }
 }
 
