@@ -11,6 +11,7 @@
 #![allow(non_snake_case)]
 
 pub mod camera;
+pub mod clock;
 pub mod commands;
 pub mod config;
 pub mod controller;
