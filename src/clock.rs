@@ -54,7 +54,7 @@
 //!
 //! # Public API
 //! - `ClockMapConfig { step_threshold_s, step_confirm, max_drift_ppm, window_s }` (serde,
-//!   `Validate`), `ClockMap::new(cfg)`
+//!   `Validate`), `ClockMap::new(cfg)` (`Default`: the default settings)
 //! - `observe(t_local_rx_s, t_remote_s) -> Option<Mapped>` (`None`: input refused),
 //!   `Mapped { t_local_s, quality: MapQuality { Mapped, Provisional, Reanchored } }`
 //! - `to_local(t_remote_s) -> Option<f64>` (no learning; `None` before the first sample)
@@ -204,6 +204,12 @@ const MIN_FIT_BINS: usize = 3;
 
 fn ok(t: f64) -> bool {
     t.is_finite() && t.abs() <= MAX_ABS_S
+}
+
+impl Default for ClockMap {
+    fn default() -> Self {
+        Self::new(ClockMapConfig::default())
+    }
 }
 
 impl ClockMap {

@@ -11,12 +11,13 @@
 //! All times here are **companion UNIX seconds** (`f64`), the clock detection capture times
 //! use, so `state_at(t_capture)` needs no conversion. Each ATTITUDE / ATTITUDE_QUATERNION /
 //! LOCAL_POSITION_NED sample is stamped with its own `time_boot_ms` mapped to that clock by
-//! `BootClock`: offset = minimum over samples of `t_receipt − time_boot_ms` (the sample that
-//! travelled fastest bounds the offset best, since delay is never negative), allowed to creep
-//! up by 200 ppm so clock drift does not freeze it, and reset on an autopilot reboot
-//! (`time_boot_ms` going back by more than 5 s) or a companion clock step (samples more than
-//! 0.5 s above the estimate 20 times in a row). A TIMESYNC round trip (`timesync_sample`)
-//! gives a direct estimate and replaces the minimum when its round trip is short. Messages
+//! `BootClock`, a `clock::ClockMap` (see its module doc): the lower envelope of
+//! `t_receipt − time_boot_ms` (the fastest samples bound the offset best, since delay is never
+//! negative) with a fitted drift, re-anchored at once on an autopilot reboot (`time_boot_ms`
+//! going back by more than 5 s) or a forward step, and after 5 samples in a row on a
+//! backward one (a companion clock step looks like a remote step of the opposite sign). A
+//! re-anchoring clears the pose history (counted in `clock_resets`). A TIMESYNC round trip
+//! (`timesync_sample`) sets the offset directly when its round trip is short. Messages
 //! with `time_boot_ms = 0` are stamped with their receipt time.
 //!
 //! # Public API
@@ -43,6 +44,7 @@ use serde::{Deserialize, Serialize};
 
 use super::flavour::{Autopilot, Mode};
 use super::messages::{set_message_interval, Target};
+use crate::clock::{ClockMap, MapQuality};
 use crate::config::{ConfigError, Validate};
 use crate::geometry::VehicleState;
 
@@ -91,86 +93,42 @@ pub struct VehicleCounters {
     pub clock_resets: u64,
 }
 
-/// Maps the autopilot's `time_boot_ms` onto the companion clock (module doc, "Clock").
+/// Maps the autopilot's `time_boot_ms` onto the companion clock (module doc, "Clock"): a
+/// `clock::ClockMap` with the default settings, fed in seconds.
 #[derive(Debug, Clone, Default)]
 pub struct BootClock {
-    offset_s: Option<f64>,
-    last_update_s: f64,
-    last_boot_ms: u32,
-    above: u32,
-    /// Round trip of the TIMESYNC estimate in use, if any.
-    timesync_rtt_s: Option<f64>,
+    map: ClockMap,
 }
 
 impl BootClock {
-    /// Creep allowed per second of companion time (200 ppm covers crystal drift).
-    const LEAK_PER_S: f64 = 2e-4;
-    const STEP_S: f64 = 0.5;
-    const STEP_COUNT: u32 = 20;
-    const REBOOT_BACK_MS: u32 = 5_000;
-    /// A TIMESYNC sample is used when its round trip is below this (s).
-    const MAX_TIMESYNC_RTT_S: f64 = 0.02;
-
-    /// Current offset (companion UNIX s − autopilot boot s), if known.
+    /// Current offset (companion s − autopilot boot s), if known.
     pub fn offset_s(&self) -> Option<f64> {
-        self.offset_s
+        self.map.offset_s()
+    }
+
+    /// The mapping underneath (drift estimate, re-anchorings).
+    pub fn map(&self) -> &ClockMap {
+        &self.map
     }
 
     /// Feeds one message stamped `boot_ms` received at `t_rx_s`; returns its companion time.
-    /// The second value is true when the mapping was reset.
+    /// The second value is true when the mapping was re-anchored (reboot, clock step).
+    /// `boot_ms == 0` (unset) and a non-finite `t_rx_s` are passed through untouched.
     pub fn observe(&mut self, t_rx_s: f64, boot_ms: u32) -> (f64, bool) {
         if boot_ms == 0 {
             return (t_rx_s, false);
         }
-        let mut reset = false;
-        if boot_ms.saturating_add(Self::REBOOT_BACK_MS) < self.last_boot_ms {
-            self.offset_s = None; // the autopilot rebooted
-            reset = true;
+        match self.map.observe(t_rx_s, boot_ms as f64 * 1e-3) {
+            Some(m) => (m.t_local_s, m.quality == MapQuality::Reanchored),
+            None => (t_rx_s, false),
         }
-        self.last_boot_ms = self.last_boot_ms.max(boot_ms);
-        if reset {
-            self.last_boot_ms = boot_ms;
-        }
-        let sample = t_rx_s - boot_ms as f64 * 1e-3;
-        let offset = match self.offset_s {
-            None => sample,
-            Some(o) => {
-                let crept = o + Self::LEAK_PER_S * (t_rx_s - self.last_update_s).max(0.0);
-                if sample > crept + Self::STEP_S {
-                    self.above += 1;
-                } else {
-                    self.above = 0;
-                }
-                if self.above >= Self::STEP_COUNT {
-                    self.above = 0;
-                    reset = true;
-                    sample
-                } else {
-                    crept.min(sample)
-                }
-            }
-        };
-        self.offset_s = Some(offset);
-        self.last_update_s = t_rx_s;
-        (boot_ms as f64 * 1e-3 + offset, reset)
     }
 
     /// A TIMESYNC reply: our request left at `t_send_s` and came back at `t_recv_s`
-    /// (companion UNIX s); the autopilot's boot clock read `tc1_ns` in between.
-    /// Returns whether the sample was used.
+    /// (companion s); the autopilot's boot clock read `tc1_ns` in between.
+    /// Returns whether the sample was used (`ClockMap::round_trip`).
     pub fn timesync_sample(&mut self, t_send_s: f64, t_recv_s: f64, tc1_ns: i64) -> bool {
-        let rtt = t_recv_s - t_send_s;
-        if !(0.0..Self::MAX_TIMESYNC_RTT_S).contains(&rtt) || tc1_ns <= 0 {
-            return false;
-        }
-        if self.timesync_rtt_s.is_some_and(|best| rtt > 2.0 * best) {
-            return false;
-        }
-        self.timesync_rtt_s = Some(rtt);
-        self.offset_s = Some(0.5 * (t_send_s + t_recv_s) - tc1_ns as f64 * 1e-9);
-        self.last_update_s = t_recv_s;
-        self.above = 0;
-        true
+        tc1_ns > 0 && self.map.round_trip(t_send_s, t_recv_s, tc1_ns as f64 * 1e-9)
     }
 }
 
@@ -582,7 +540,7 @@ mod tests {
         // Companion time of autopilot boot time 10.51 s (between the 10.50 and 10.52 samples).
         let t = T0 + delay + 10.51;
         let s = v.state_at(t).unwrap();
-        // Offsets creep by ≤ 200 ppm between fastest samples: ~12 µs here.
+        // Constant delay: the envelope is exact (no drift fitted yet on 1 s of data).
         assert!((s.r_ned_m.x - 2.0 * 0.51).abs() < 1e-4, "x {}", s.r_ned_m.x);
         assert!((s.yaw_rad() - 0.5 * 0.51).abs() < 1e-4, "yaw {}", s.yaw_rad());
         assert!((s.v_ned_mps.x - 2.0).abs() < 1e-6);
