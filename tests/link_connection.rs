@@ -256,3 +256,58 @@ async fn tcpout_reassembles_a_byte_stream() {
     drop(server);
     assert!(matches!(timeout(T, rx.recv()).await.unwrap(), Err(LinkError::Closed)));
 }
+
+/// A TCP peer that accepts and never reads: once the socket buffers are full, a send fails
+/// with `WriteTimeout` (transient) instead of hanging; if that frame was torn, the write side
+/// is closed and the peer's byte stream is every sent frame whole, then the torn prefix, then
+/// EOF (never a frame following half of another).
+#[tokio::test]
+async fn tcpout_send_to_a_peer_that_never_reads_times_out() {
+    use tokio::io::AsyncReadExt;
+    // A small receive buffer on the peer so the buffers fill after a few hundred kB at most.
+    let sock = tokio::net::TcpSocket::new_v4().unwrap();
+    sock.set_recv_buffer_size(4096).unwrap();
+    sock.bind("127.0.0.1:0".parse().unwrap()).unwrap();
+    let listener = sock.listen(1).unwrap();
+    let link = LinkConfig { write_timeout_s: 0.05, ..url(format!("tcpout:{}", listener.local_addr().unwrap())) };
+    let (ap, security) = (autopilot(Some(1)), SecurityConfig::default());
+    let (link, accepted) = tokio::join!(open(&link, &ap, &security), listener.accept());
+    let (rx, mut tx) = link.unwrap();
+    let (mut peer, _) = accepted.unwrap();
+
+    // The outer timeout is a safety net for a hang (the bug), not a timing assertion.
+    let msg = text("filling the socket buffers of a peer that does not read");
+    let (sent, err) = timeout(Duration::from_secs(120), async {
+        let mut sent = Vec::new();
+        loop {
+            match tx.send(&msg).await {
+                Ok(f) => sent.extend_from_slice(f.frame.bytes()),
+                Err(e) => return (sent, e),
+            }
+        }
+    })
+    .await
+    .expect("send hung: no write timeout");
+    let LinkError::WriteTimeout { written, len, .. } = err else { panic!("expected WriteTimeout, got {err:?}") };
+    assert!(err.is_transient());
+    assert!(written < len);
+    assert_eq!(tx.counters().timeouts, 1);
+
+    let next = timeout(T, tx.send(&msg)).await.expect("second send hung").unwrap_err();
+    if written > 0 {
+        // Torn: the write side is closed for good, and that is not transient.
+        assert!(matches!(next, LinkError::WriteClosed), "{next:?}");
+        assert!(!next.is_transient());
+    } else {
+        // Nothing went out: the stream is intact and still full.
+        assert!(matches!(next, LinkError::WriteTimeout { written: 0, .. }), "{next:?}");
+    }
+
+    // What the peer got: every frame reported sent, whole and in order, then at most the torn
+    // prefix, then EOF.
+    drop((rx, tx));
+    let mut got = Vec::new();
+    timeout(Duration::from_secs(60), peer.read_to_end(&mut got)).await.expect("peer read hung").unwrap();
+    assert_eq!(got.len(), sent.len() + written);
+    assert!(got[..sent.len()] == sent[..], "the stream differs from the frames sent");
+}

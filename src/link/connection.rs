@@ -14,6 +14,17 @@
 //! - `tcpout:HOST:PORT`: connect to a TCP server (ArduPilot SITL: `tcpout:127.0.0.1:5760`).
 //! - `serial:PORT:BAUD`: a serial port, 8N1, no flow control (`serial:/dev/ttyAMA0:921600`).
 //!
+//! # Write timeout
+//! Every send is bounded by `write_timeout_s` (default 0.05 s), so a TCP peer that stops
+//! reading (or a stalled serial port) cannot hang the control loop, SIGTERM handling included.
+//! A send that runs out of time returns `LinkError::WriteTimeout` (transient: counted, the
+//! frame is dropped, the loop goes on). If the frame was torn (some but not all of its bytes
+//! written on a byte stream), the stream would carry half a frame in front of the next one,
+//! so the write side is closed there and then (for TCP, a FIN after the torn bytes); every
+//! later send returns `LinkError::WriteClosed`, which is not transient: the run ends and
+//! whoever restarts it reconnects. A write half cannot be reconnected alone here (`LinkRx`
+//! owns the read half of the same socket). Datagrams are never torn.
+//!
 //! # Why not `mavlink::connect_async`
 //! The crate's connections retry every parse error inside `recv` (UDP, serial), so garbage
 //! and CRC failures are invisible, and `recv_raw` drops frames outside the dialect silently.
@@ -22,7 +33,7 @@
 //! the crate for CRC, message encoding/decoding and signing only.
 //!
 //! # Public API
-//! - `LinkConfig` (the `[link]` section: URL, telemetry rate; serde, `Validate`),
+//! - `LinkConfig` (the `[link]` section: URL, telemetry rate, write timeout; serde, `Validate`),
 //!   `LinkAddress::parse(url)`
 //! - `open(&LinkConfig, &AutopilotConfig, &SecurityConfig) -> Result<(LinkRx, LinkTx), LinkError>`
 //! - `LinkRx::recv(&mut self) -> Result<Received, LinkError>`: the next accepted frame,
@@ -80,18 +91,22 @@ pub struct LinkConfig {
     /// Rate asked of ATTITUDE and LOCAL_POSITION_NED with MAV_CMD_SET_MESSAGE_INTERVAL (Hz);
     /// 0 sends no request (the autopilot's own stream settings apply). Default 50.
     pub telemetry_rate_hz: f64,
+    /// Longest a send may take (s) before it fails with `LinkError::WriteTimeout` (module doc,
+    /// "Write timeout"). In [0.001, 10]. Default 0.05.
+    pub write_timeout_s: f64,
 }
 
 impl Default for LinkConfig {
     fn default() -> Self {
-        Self { url: "udpin:0.0.0.0:14540".into(), telemetry_rate_hz: 50.0 }
+        Self { url: "udpin:0.0.0.0:14540".into(), telemetry_rate_hz: 50.0, write_timeout_s: 0.05 }
     }
 }
 
 impl Validate for LinkConfig {
     fn validate(&self, key: &str) -> Result<(), ConfigError> {
         LinkAddress::parse(&self.url).map_err(|reason| ConfigError::new(ConfigError::key(key, "url"), reason))?;
-        ConfigError::in_range(key, "telemetry_rate_hz", self.telemetry_rate_hz, 0.0, 1000.0)
+        ConfigError::in_range(key, "telemetry_rate_hz", self.telemetry_rate_hz, 0.0, 1000.0)?;
+        ConfigError::in_range(key, "write_timeout_s", self.write_timeout_s, 0.001, 10.0)
     }
 }
 
@@ -152,13 +167,19 @@ pub enum LinkError {
     Closed,
     #[error("no peer yet: nothing sent until the autopilot has been heard on this udpin link")]
     NoPeerYet,
+    /// A send ran out of `write_timeout_s`; the frame was dropped. `written` bytes of `len`
+    /// went out; if `0 < written < len` the write side has been closed (module doc).
+    #[error("link write timed out after {timeout_s} s ({written} of {len} bytes written)")]
+    WriteTimeout { timeout_s: f64, written: usize, len: usize },
+    #[error("the link's write side was closed after a write timed out mid-frame (the stream would carry a torn frame); reconnect")]
+    WriteClosed,
 }
 
 impl LinkError {
     /// Errors after which the link is still usable (retry later).
     pub fn is_transient(&self) -> bool {
         match self {
-            LinkError::NoPeerYet => true,
+            LinkError::NoPeerYet | LinkError::WriteTimeout { .. } => true,
             LinkError::Io(e) => matches!(
                 e.kind(),
                 std::io::ErrorKind::ConnectionRefused | std::io::ErrorKind::ConnectionReset | std::io::ErrorKind::WouldBlock
@@ -212,7 +233,10 @@ pub struct TxCounters {
     pub frames: u64,
     pub bytes: u64,
     pub no_peer: u64,
+    /// Every failed send, timeouts included.
     pub errors: u64,
+    /// Sends that ran out of `write_timeout_s`.
+    pub timeouts: u64,
 }
 
 /// State both halves see: the autopilot's id and, for udpin, where to reply.
@@ -248,6 +272,8 @@ enum TxTransport {
     UdpIn(Arc<UdpSocket>),
     UdpOut { socket: Arc<UdpSocket>, dest: SocketAddr },
     Stream(BoxWrite),
+    /// Closed after a torn write; every send fails with `LinkError::WriteClosed`.
+    Closed,
 }
 
 pub struct LinkRx {
@@ -267,7 +293,20 @@ pub struct LinkTx {
     configured_system: Option<u8>,
     autopilot_component: u8,
     seq: u8,
+    write_timeout: std::time::Duration,
     counters: TxCounters,
+}
+
+/// Writes `buf` from `*written` on, counting what went out (so a timeout knows whether the
+/// frame was torn).
+async fn write_counted(w: &mut BoxWrite, buf: &[u8], written: &mut usize) -> std::io::Result<()> {
+    while *written < buf.len() {
+        match w.write(&buf[*written..]).await? {
+            0 => return Err(std::io::ErrorKind::WriteZero.into()),
+            n => *written += n,
+        }
+    }
+    Ok(())
 }
 
 async fn resolve(host: &str, port: u16, url: &str) -> Result<SocketAddr, LinkError> {
@@ -360,6 +399,7 @@ pub async fn open(
         configured_system: autopilot.system(),
         autopilot_component: autopilot.component_id,
         seq: 0,
+        write_timeout: std::time::Duration::from_secs_f64(link.write_timeout_s.clamp(0.001, 10.0)),
         counters: TxCounters::default(),
     };
     Ok((rx, tx))
@@ -455,7 +495,7 @@ impl LinkTx {
     pub fn local_addr(&self) -> Option<SocketAddr> {
         match &self.transport {
             TxTransport::UdpIn(s) | TxTransport::UdpOut { socket: s, .. } => s.local_addr().ok(),
-            TxTransport::Stream(_) => None,
+            TxTransport::Stream(_) | TxTransport::Closed => None,
         }
     }
 
@@ -473,8 +513,13 @@ impl LinkTx {
         RawFrame::from_v2_raw(&raw)
     }
 
-    /// Sends `msg` as one MAVLink 2 frame; returns the exact bytes sent.
+    /// Sends `msg` as one MAVLink 2 frame within `write_timeout_s`; returns the exact bytes
+    /// sent. A timeout is `LinkError::WriteTimeout`; after a torn one, `WriteClosed`.
     pub async fn send(&mut self, msg: &MavMessage) -> Result<SentFrame, LinkError> {
+        if matches!(self.transport, TxTransport::Closed) {
+            self.counters.errors += 1;
+            return Err(LinkError::WriteClosed);
+        }
         let peer = match &self.transport {
             TxTransport::UdpIn(_) => match self.shared.peer() {
                 Some(p) => Some(p),
@@ -486,15 +531,33 @@ impl LinkTx {
             _ => None,
         };
         let frame = self.encode(msg);
+        let bytes = frame.bytes();
+        let limit = self.write_timeout;
+        let mut written = 0;
         let result = match (&mut self.transport, peer) {
-            (TxTransport::UdpIn(s), Some(p)) => s.send_to(frame.bytes(), p).await.map(|_| ()),
-            (TxTransport::UdpOut { socket, dest }, _) => socket.send_to(frame.bytes(), *dest).await.map(|_| ()),
-            (TxTransport::Stream(w), _) => w.write_all(frame.bytes()).await,
-            (TxTransport::UdpIn(_), None) => unreachable!("checked above"),
+            (TxTransport::UdpIn(s), Some(p)) => tokio::time::timeout(limit, s.send_to(bytes, p)).await.map(|r| r.map(|_| ())),
+            (TxTransport::UdpOut { socket, dest }, _) => {
+                tokio::time::timeout(limit, socket.send_to(bytes, *dest)).await.map(|r| r.map(|_| ()))
+            }
+            (TxTransport::Stream(w), _) => tokio::time::timeout(limit, write_counted(w, bytes, &mut written)).await,
+            (TxTransport::UdpIn(_), None) | (TxTransport::Closed, _) => unreachable!("checked above"),
         };
-        if let Err(e) = result {
-            self.counters.errors += 1;
-            return Err(e.into());
+        match result {
+            Ok(Ok(())) => {}
+            Ok(Err(e)) => {
+                self.counters.errors += 1;
+                return Err(e.into());
+            }
+            Err(_elapsed) => {
+                self.counters.errors += 1;
+                self.counters.timeouts += 1;
+                if written > 0 {
+                    // Torn frame: close rather than let the next frame follow half of this one.
+                    // Dropping a TCP write half shuts it down.
+                    self.transport = TxTransport::Closed;
+                }
+                return Err(LinkError::WriteTimeout { timeout_s: limit.as_secs_f64(), written, len: bytes.len() });
+            }
         }
         self.counters.frames += 1;
         self.counters.bytes += frame.bytes().len() as u64;
@@ -532,6 +595,8 @@ mod tests {
         assert_eq!(e.key, "link.url");
         let e = LinkConfig { telemetry_rate_hz: -1.0, ..Default::default() }.validate("link").unwrap_err();
         assert_eq!(e.key, "link.telemetry_rate_hz");
+        let e = LinkConfig { write_timeout_s: 0.0, ..Default::default() }.validate("link").unwrap_err();
+        assert_eq!(e.key, "link.write_timeout_s");
         let e = AutopilotConfig { component_id: 0, ..Default::default() }.validate("autopilot").unwrap_err();
         assert_eq!(e.key, "autopilot.component_id");
     }
