@@ -605,6 +605,22 @@ mod tests {
     }
 
     #[test]
+    fn boot_clock_follows_a_companion_clock_step_both_ways() {
+        // The companion wall clock steps +0.5 s (a backward step of the remote clock as seen
+        // from here): provisional for 4 samples, re-anchored on the 5th; then −0.5 s: at once.
+        let mut c = BootClock::default();
+        for i in 0..100u32 {
+            assert_eq!(c.observe(T0 + 10.0 + 0.02 * i as f64 + 0.01, 10_000 + 20 * i), (T0 + 10.0 + 0.02 * i as f64 + 0.01, false));
+        }
+        let resets: Vec<bool> = (100..105u32).map(|i| c.observe(T0 + 10.5 + 0.02 * i as f64 + 0.01, 10_000 + 20 * i).1).collect();
+        assert_eq!(resets, [false, false, false, false, true]);
+        assert!((c.offset_s().unwrap() - (T0 + 0.51)).abs() < 1e-6);
+        assert!(c.observe(T0 + 10.0 + 0.02 * 105.0 + 0.01, 10_000 + 20 * 105).1);
+        assert!((c.offset_s().unwrap() - (T0 + 0.01)).abs() < 1e-6);
+        assert_eq!(c.map().steps(), 2);
+    }
+
+    #[test]
     fn timesync_replaces_the_offset_when_the_round_trip_is_short() {
         let mut c = BootClock::default();
         c.observe(T0 + 10.05, 10_000); // 50 ms transport delay
