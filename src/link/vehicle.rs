@@ -25,8 +25,10 @@
 //! - `handle(t_rx_unix_s, &MavMessage) -> bool` (true if the message was used): HEARTBEAT,
 //!   ATTITUDE, ATTITUDE_QUATERNION, LOCAL_POSITION_NED, TIMESYNC replies
 //! - `timesync_sample(t_send_unix_s, t_recv_unix_s, tc1_ns)`: a TIMESYNC reply to our request
-//! - `heartbeat() -> Option<&HeartbeatInfo>`, `heartbeat_age_s(now)`, `mode() -> Option<Mode>`,
-//!   `is_commandable()`, `armed()`
+//! - `heartbeat() -> Option<&HeartbeatInfo>` (`HeartbeatInfo::identify() -> Result<Vehicle,
+//!   Unsupported>` from its flavour and `mav_type`), `heartbeat_age_s(now)`,
+//!   `mode() -> Option<Mode>` (decoded with the vehicle's class), `is_commandable()` (only a
+//!   supported class), `armed()`
 //! - `state_at(t_unix_s) -> Option<VehicleState>` (slerp / linear inside the history; hold or
 //!   constant-rate extrapolation up to `max_extrapolation_s` outside it; `None` beyond)
 //! - `latest() -> Option<(f64, VehicleState)>`, `counters()`
@@ -35,13 +37,13 @@
 
 use std::collections::VecDeque;
 
-use mavlink::dialects::ardupilotmega::{MavMessage, MavModeFlag, MavState};
+use mavlink::dialects::ardupilotmega::{MavMessage, MavModeFlag, MavState, MavType};
 use mavlink::MessageData;
 use mavlink::dialects::ardupilotmega::{ATTITUDE_DATA, ATTITUDE_QUATERNION_DATA, LOCAL_POSITION_NED_DATA};
 use nalgebra::{Quaternion, UnitQuaternion, Vector3};
 use serde::{Deserialize, Serialize};
 
-use super::flavour::{Autopilot, Mode};
+use super::flavour::{Autopilot, Mode, Unsupported, Vehicle};
 use super::messages::{set_message_interval, Target};
 use crate::config::{ConfigError, Validate};
 use crate::geometry::VehicleState;
@@ -74,12 +76,26 @@ impl Validate for VehicleConfig {
 pub struct HeartbeatInfo {
     /// Flavour (from the heartbeat, or the configured override); `None` if unsupported.
     pub autopilot: Option<Autopilot>,
+    /// `HEARTBEAT.type`: with the flavour, it fixes the vehicle class and its mode numbers.
+    pub mav_type: MavType,
     pub custom_mode: u32,
     pub base_mode: MavModeFlag,
     pub armed: bool,
     pub system_status: MavState,
     /// Receipt time (companion UNIX s).
     pub t_unix_s: f64,
+}
+
+impl HeartbeatInfo {
+    /// The vehicle boxtrack may command, or why not (`Vehicle::identify`).
+    pub fn identify(&self) -> Result<Vehicle, Unsupported> {
+        Vehicle::identify(self.autopilot, self.mav_type)
+    }
+
+    /// The vehicle as a mode decoder, supported or not; `None` if flavour or class is unknown.
+    pub fn classify(&self) -> Option<Vehicle> {
+        Vehicle::classify(self.autopilot?, self.mav_type)
+    }
 }
 
 /// Counters of telemetry the tracker refused.
@@ -330,6 +346,7 @@ impl VehicleTracker {
             MavMessage::HEARTBEAT(h) => {
                 self.heartbeat = Some(HeartbeatInfo {
                     autopilot: self.autopilot_override.or(Autopilot::from_mav(h.autopilot)),
+                    mav_type: h.mavtype,
                     custom_mode: h.custom_mode,
                     base_mode: h.base_mode,
                     armed: h.base_mode.contains(MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED),
@@ -421,14 +438,17 @@ impl VehicleTracker {
         self.heartbeat.map(|h| now_unix_s - h.t_unix_s)
     }
 
+    /// The mode of the last heartbeat, decoded with the vehicle's class (a Rover's 4 is HOLD);
+    /// `None` before a heartbeat or when flavour or class is unknown.
     pub fn mode(&self) -> Option<Mode> {
         let h = self.heartbeat?;
-        Some(h.autopilot?.mode_of(h.custom_mode))
+        Some(h.classify()?.mode_of(h.custom_mode))
     }
 
-    /// Whether the last heartbeat shows offboard (PX4) or GUIDED (ArduPilot).
+    /// Whether the last heartbeat shows a vehicle boxtrack commands (a multirotor) in its
+    /// setpoint mode: offboard (PX4) or GUIDED (ArduPilot).
     pub fn is_commandable(&self) -> bool {
-        self.mode().is_some_and(|m| m.is_commandable())
+        self.heartbeat.is_some_and(|h| h.identify().is_ok_and(|v| v.is_commandable(h.custom_mode)))
     }
 
     pub fn armed(&self) -> bool {
@@ -551,6 +571,33 @@ mod tests {
         let mut v = VehicleTracker::new(VehicleConfig::default());
         v.handle(T0, &heartbeat());
         assert!(v.mode().is_none());
+    }
+
+    #[test]
+    fn a_rover_in_hold_is_decoded_as_hold_and_never_commandable() {
+        let rover_hb = |custom_mode| {
+            let MavMessage::HEARTBEAT(mut h) = ap_heartbeat(MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA, custom_mode, true)
+            else {
+                unreachable!()
+            };
+            h.mavtype = MavType::MAV_TYPE_GROUND_ROVER;
+            MavMessage::HEARTBEAT(h)
+        };
+        let mut v = VehicleTracker::new(VehicleConfig::default());
+        v.handle(T0, &rover_hb(4));
+        let hb = v.heartbeat().unwrap();
+        assert_eq!(hb.mav_type, MavType::MAV_TYPE_GROUND_ROVER);
+        assert_eq!(v.mode().unwrap().name(), "HOLD");
+        assert!(!v.is_commandable());
+        let err = hb.identify().unwrap_err();
+        assert!(err.to_string().contains("GROUND_ROVER"), "{err}");
+        // Even in its own GUIDED (15) a rover is not commanded.
+        v.handle(T0 + 1.0, &rover_hb(15));
+        assert!(v.mode().unwrap().is_guided() && !v.is_commandable());
+        // A quadrotor in 4 is.
+        v.handle(T0 + 2.0, &ap_heartbeat(MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA, 4, true));
+        assert!(v.is_commandable());
+        assert_eq!(v.heartbeat().unwrap().identify(), Ok(crate::link::flavour::Vehicle::copter(Autopilot::ArduPilot)));
     }
 
     /// Feeds 50 Hz telemetry with a known delay and a yaw turning at 0.5 rad/s.
