@@ -76,6 +76,7 @@ HOMES = {  # the autopilots' own SITL default homes: lat, lon, alt AMSL
 @dataclass
 class Config:
     autopilot: str = "px4"
+    vehicle_type: str = "quadrotor"  # modes.VEHICLE_TYPES: HEARTBEAT.type and ArduPilot's mode table
     sysid: int = 1
     hb_rate: float = 1.0
     tau: float = 0.3
@@ -99,7 +100,7 @@ class Autopilot:
     def __init__(self, cfg: Config, links, faults: Faults, truth=None, cmdlog=None,
                  unix_time: Callable[[], float] = time.time):
         self.cfg = cfg
-        self.fl: Flavour = flavour(cfg.autopilot)
+        self.fl: Flavour = flavour(cfg.autopilot, cfg.vehicle_type)
         self.px4 = cfg.autopilot == "px4"
         self.links = links
         self.faults = faults
@@ -473,6 +474,8 @@ class Autopilot:
         if cmd == R.MAV_CMD_NAV_TAKEOFF:
             return self._cmd_takeoff(p, t)
         if cmd == R.MAV_CMD_NAV_LAND:
+            if not self.fl.land_mode:
+                return R.MAV_RESULT_UNSUPPORTED, f"no LAND mode on {self.cfg.vehicle_type}"
             self.set_mode(self.fl.mode(self.fl.land_mode), t, "NAV_LAND")
             return R.MAV_RESULT_ACCEPTED, ""
         if cmd == R.MAV_CMD_NAV_RETURN_TO_LAUNCH:
@@ -804,7 +807,7 @@ class Autopilot:
         if self.armed:
             base |= M.MAV_MODE_FLAG_SAFETY_ARMED
         status = M.MAV_STATE_ACTIVE if self.armed else M.MAV_STATE_STANDBY
-        return M.MAVLink_heartbeat_message(M.MAV_TYPE_QUADROTOR, self.fl.autopilot_type, base,
+        return M.MAVLink_heartbeat_message(self.fl.mav_type, self.fl.autopilot_type, base,
                                            self.mode.custom_mode, status, 3)
 
     def _global(self) -> Tuple[int, int, float]:

@@ -21,6 +21,7 @@ from typing import List, Optional
 from .autopilot import Autopilot, Config
 from .faults import Faults, parse_mode_change, parse_window
 from .link import UdpLink
+from .modes import VEHICLE_TYPES
 from .records import CommandLog, TruthWriter
 
 
@@ -42,9 +43,14 @@ def _param(text: str):
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="mock_autopilot.py",
-        description="pymavlink stand-in for a PX4 / ArduPilot Copter flight controller "
+        description="pymavlink stand-in for a PX4 / ArduPilot flight controller (a multirotor; "
+                    "--vehicle-type changes only what it reports) "
                     "(system 1, component 1, MAVLink 2, loopback UDP only).")
     p.add_argument("--autopilot", choices=["px4", "ardupilot"], default="px4")
+    p.add_argument("--vehicle-type", choices=list(VEHICLE_TYPES), default="quadrotor",
+                   help="HEARTBEAT.type (QUADROTOR, GROUND_ROVER, FIXED_WING) and, for ArduPilot, "
+                        "that firmware's mode numbers (Rover HOLD is 4, GUIDED 15). The kinematics "
+                        "stay a multirotor's. Default quadrotor.")
     p.add_argument("--link", action="append", default=[], metavar="SPEC",
                    help="udpout:127.0.0.1:PORT (send to a listener, e.g. MAVSDK udpin://) or "
                         "udpin:127.0.0.1:PORT (listen; reply to peers). Repeatable.")
@@ -59,7 +65,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="start point in local NED; D is the (flat) ground there (default 0,0,0)")
     p.add_argument("--start-yaw", type=float, default=0.0, metavar="DEG")
     p.add_argument("--start-mode", default=None, metavar="MODE",
-                   help="initial mode (default: PX4 HOLD; ArduPilot STABILIZE, LOITER airborne)")
+                   help="initial mode (default: PX4 HOLD; ArduPilot Copter STABILIZE, LOITER "
+                        "airborne; Rover MANUAL, HOLD airborne; Plane MANUAL, LOITER airborne)")
     p.add_argument("--home", type=_triple, default=None, metavar="LAT,LON,ALT",
                    help="geodetic origin of the local frame (default: the autopilot's SITL home)")
     p.add_argument("--param", type=_param, action="append", default=[], metavar="NAME=VALUE",
@@ -107,7 +114,7 @@ def main(argv: Optional[List[str]] = None) -> int:
             mode_changes=[parse_mode_change(m) for m in args.pilot_mode_change],
             loss=args.loss, latency_s=args.latency / 1000.0, jitter_s=args.jitter / 1000.0,
             garbage_rate=args.garbage, rng=random.Random(args.seed))
-        cfg = Config(autopilot=args.autopilot, sysid=args.sysid, hb_rate=args.hb_rate,
+        cfg = Config(autopilot=args.autopilot, vehicle_type=args.vehicle_type, sysid=args.sysid, hb_rate=args.hb_rate,
                      tau=args.tau, tau_att=args.tau_att, start_airborne=args.start_airborne,
                      start_pos=args.start_pos, start_yaw_deg=args.start_yaw,
                      start_mode=args.start_mode, home=args.home, deny_arm=args.deny_arm,
@@ -141,7 +148,8 @@ def main(argv: Optional[List[str]] = None) -> int:
             print(f"mock_autopilot: {e}", file=sys.stderr)
             return 2
         for link in links:
-            print(f"mock_autopilot: {args.autopilot} sysid {args.sysid}: {link.describe()} ({link.spec})",
+            print(f"mock_autopilot: {args.autopilot} {args.vehicle_type} sysid {args.sysid}: "
+                  f"{link.describe()} ({link.spec})",
                   file=sys.stderr, flush=True)
         t0 = time.monotonic()
         print("READY", flush=True)

@@ -1,8 +1,16 @@
 """The two autopilot flavours: flight-mode names, custom-mode encoding, and what each mode does.
 
 PX4 packs ``custom_mode = main << 16 | sub << 24`` (px4_custom_mode.h); MAV_CMD_DO_SET_MODE
-carries main in param2 and sub in param3 (cast to uint8). ArduPilot Copter's custom_mode is
-the plain Mode::Number, in param2 of DO_SET_MODE and in SET_MODE.custom_mode.
+carries main in param2 and sub in param3 (cast to uint8), the same on every vehicle type.
+ArduPilot's custom_mode is the plain Mode::Number, in param2 of DO_SET_MODE and in
+SET_MODE.custom_mode, and the numbers are those of the vehicle's firmware: 4 is GUIDED on
+Copter but HOLD on Rover and ACRO on Plane, whose GUIDED is 15 (ArduCopter/mode.h,
+Rover/mode.h, ArduPlane/mode.h).
+
+``--vehicle-type`` (``VEHICLE_TYPES``) picks HEARTBEAT.type and, for ArduPilot, the mode table
+(ArduCopter, ArduRover, ArduPlane). The kinematics stay a multirotor's: a rover or plane mock
+exists to check that a companion reads the heartbeat right and refuses the vehicle, not to
+drive or fly like one.
 
 Every mode maps onto one *behaviour* the mock knows how to fly:
 
@@ -14,6 +22,8 @@ Every mode maps onto one *behaviour* the mock knows how to fly:
 * ``land``     -- descend at the land speed and disarm after touchdown.
 * ``rtl``      -- climb to the return altitude, fly home, land.
 * ``external`` -- follow the companion's setpoints (PX4 OFFBOARD, ArduPilot GUIDED).
+
+Rover and Plane have no LAND mode (``land_mode = ""``): MAV_CMD_NAV_LAND is unsupported there.
 """
 
 from __future__ import annotations
@@ -24,6 +34,13 @@ from typing import Dict, Optional, Tuple
 from .mav import mavlink
 
 HOLD, TAKEOFF, LAND, RTL, EXTERNAL = "hold", "takeoff", "land", "rtl", "external"
+
+# --vehicle-type -> HEARTBEAT.type
+VEHICLE_TYPES: Dict[str, int] = {
+    "quadrotor": mavlink.MAV_TYPE_QUADROTOR,
+    "rover": mavlink.MAV_TYPE_GROUND_ROVER,
+    "plane": mavlink.MAV_TYPE_FIXED_WING,
+}
 
 
 @dataclass(frozen=True)
@@ -43,6 +60,7 @@ class Flavour:
 
     name = ""
     autopilot_type = 0
+    mav_type = mavlink.MAV_TYPE_QUADROTOR  # HEARTBEAT.type; set per instance by flavour()
     external_mode = ""  # OFFBOARD / GUIDED
     hold_mode = ""
     land_mode = ""
@@ -172,5 +190,63 @@ class ArduCopter(Flavour):
         return (m, "") if m else (None, f"mode {n} not supported by the mock")
 
 
-def flavour(name: str) -> Flavour:
-    return {"px4": Px4, "ardupilot": ArduCopter}[name]()
+class ArduRover(ArduCopter):
+    """ArduPilot Rover numbers (Rover/mode.h). HOLD is 4, the number that is GUIDED on Copter."""
+
+    modes = {
+        m.name: m
+        for m in [
+            Mode("MANUAL", 0, HOLD),
+            Mode("ACRO", 1, HOLD),
+            Mode("STEERING", 3, HOLD),
+            Mode("HOLD", 4, HOLD),
+            Mode("LOITER", 5, HOLD),
+            Mode("AUTO", 10, HOLD),  # missions are not modelled
+            Mode("RTL", 11, RTL, armable=False),
+            Mode("SMART_RTL", 12, RTL, armable=False),
+            Mode("GUIDED", 15, EXTERNAL),
+        ]
+    }
+    aliases = {"OFFBOARD": "GUIDED", "POSCTL": "HOLD"}
+    hold_mode = "HOLD"
+    land_mode = ""
+    ground_start_mode = "MANUAL"
+    air_start_mode = "HOLD"
+
+
+class ArduPlane(ArduCopter):
+    """ArduPilot Plane numbers (ArduPlane/mode.h). 4 is ACRO, GUIDED is 15."""
+
+    modes = {
+        m.name: m
+        for m in [
+            Mode("MANUAL", 0, HOLD),
+            Mode("CIRCLE", 1, HOLD),
+            Mode("STABILIZE", 2, HOLD),
+            Mode("ACRO", 4, HOLD),
+            Mode("FBWA", 5, HOLD),
+            Mode("FBWB", 6, HOLD),
+            Mode("CRUISE", 7, HOLD),
+            Mode("AUTO", 10, HOLD),  # missions are not modelled
+            Mode("RTL", 11, RTL, armable=False),
+            Mode("LOITER", 12, HOLD),
+            Mode("GUIDED", 15, EXTERNAL),
+        ]
+    }
+    aliases = {"OFFBOARD": "GUIDED", "HOLD": "LOITER", "FLY_BY_WIRE_A": "FBWA", "FLY_BY_WIRE_B": "FBWB"}
+    hold_mode = "LOITER"
+    land_mode = ""
+    ground_start_mode = "MANUAL"
+    air_start_mode = "LOITER"
+
+
+def flavour(name: str, vehicle_type: str = "quadrotor") -> Flavour:
+    """The mode table of autopilot `name` flying a `vehicle_type` (a VEHICLE_TYPES key)."""
+    if vehicle_type not in VEHICLE_TYPES:
+        raise ValueError(f"unknown vehicle type {vehicle_type!r} (one of {', '.join(VEHICLE_TYPES)})")
+    if name == "px4":
+        fl: Flavour = Px4()  # PX4's custom_mode encoding does not depend on the vehicle type
+    else:
+        fl = {"quadrotor": ArduCopter, "rover": ArduRover, "plane": ArduPlane}[vehicle_type]()
+    fl.mav_type = VEHICLE_TYPES[vehicle_type]
+    return fl
