@@ -7,7 +7,8 @@
 use serde_json::{Map, Value};
 
 use super::warn::WarnLimiter;
-use super::{Candidate, DetectionConfig, DetectionCounters, DropReason, Frame, TimeSource};
+use super::{CaptureClock, Candidate, DetectionConfig, DetectionCounters, DropReason, Frame, TimeSource};
+use crate::clock::ClockMap;
 use crate::camera::{BoxPx, Intrinsics};
 
 /// Stateful validator: it remembers the last capture time (duplicates, order) and counts.
@@ -17,8 +18,25 @@ pub struct Validator {
     width_px: f64,
     height_px: f64,
     last_t_s: Option<f64>,
+    /// The detector clock's mapping, for `CaptureClock::Estimated`.
+    clock: ClockMap,
     counters: DetectionCounters,
     warn: WarnLimiter,
+}
+
+/// When a datagram arrived: the runtime's clock, and how far the companion's wall clock
+/// (the one a detector on this machine stamps with) is ahead of it at that moment.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Receipt {
+    pub t_s: f64,
+    pub wall_minus_runtime_s: f64,
+}
+
+impl Receipt {
+    /// A receipt on the detector's own clock (no mapping).
+    pub fn same_clock(t_s: f64) -> Self {
+        Self { t_s, wall_minus_runtime_s: 0.0 }
+    }
 }
 
 /// Rounds to the microsecond: what a tlog record carries exactly.
@@ -123,6 +141,7 @@ impl Validator {
             width_px: intrinsics.width_px as f64,
             height_px: intrinsics.height_px as f64,
             last_t_s: None,
+            clock: ClockMap::default(),
             counters: DetectionCounters::default(),
             warn,
         }
@@ -156,8 +175,26 @@ impl Validator {
         self.warn.warn("detection box", reason, "", now_s);
     }
 
-    /// Parses and validates one datagram received at `now_unix_s`.
+    /// Parses and validates one datagram received at `now_unix_s`, on the clock the
+    /// detector stamps with (tests, tools).
     pub fn datagram(&mut self, bytes: &[u8], now_unix_s: f64) -> Result<Frame, DropReason> {
+        self.datagram_at(bytes, Receipt::same_clock(now_unix_s))
+    }
+
+    /// The detector's capture time on the runtime's clock (`CaptureClock`); `None` if the
+    /// estimated mapping refused it.
+    fn map_capture(&mut self, t_detector_s: f64, rx: Receipt) -> Option<f64> {
+        match self.cfg.capture_clock {
+            CaptureClock::Companion => Some(t_detector_s - rx.wall_minus_runtime_s),
+            CaptureClock::Estimated => self.clock.observe(rx.t_s, t_detector_s).map(|m| m.t_local_s),
+        }
+    }
+
+    /// Parses and validates one datagram received at `rx` (the runtime's clock, and what the
+    /// companion's wall clock read then): the capture time is mapped onto the runtime's
+    /// clock before it is judged.
+    pub fn datagram_at(&mut self, bytes: &[u8], rx: Receipt) -> Result<Frame, DropReason> {
+        let now_unix_s = rx.t_s;
         let obj = match parse_object(bytes) {
             Ok(o) => o,
             Err(r) => return Err(self.drop_frame(r, "not a JSON object", now_unix_s)),
@@ -172,8 +209,9 @@ impl Validator {
         let Some(Value::Array(list)) = obj.get("detections") else {
             return Err(self.drop_frame(DropReason::WrongType, "field `detections` must be a list", now_unix_s));
         };
-        let (t_capture, source) = match t {
-            Some(t) => (round_us(t), TimeSource::Capture),
+        let (t_capture, source) = match t.map(|t| self.map_capture(t, rx)) {
+            Some(Some(t)) => (round_us(t), TimeSource::Capture),
+            Some(None) => return Err(self.drop_frame(DropReason::NonFinite, "field `t` (capture clock)", now_unix_s)),
             None => (round_us(now_unix_s), TimeSource::Receipt),
         };
         if let Err(r) = self.check_time(t_capture, now_unix_s) {

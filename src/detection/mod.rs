@@ -51,7 +51,7 @@ pub mod select;
 pub mod udp;
 mod warn;
 
-pub use json::Validator;
+pub use json::{Receipt, Validator};
 
 /// Where a frame's time comes from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -217,6 +217,25 @@ pub struct DetectionConfig {
     pub warn_interval_s: f64,
     /// Frames buffered by `UdpSource::spawn` between the socket and a consumer. Default 16.
     pub channel_capacity: usize,
+    /// The clock of the datagrams' `t`: `companion` (default) or `estimated`.
+    pub capture_clock: CaptureClock,
+}
+
+/// Which clock a detector's `t` is on, and so how it is mapped onto the runtime's monotonic
+/// clock (docs/detection.md, "Time").
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum CaptureClock {
+    /// This machine's wall clock (a detector next to boxtrack stamping `time.time()`):
+    /// mapped exactly by the wall clock's offset from the runtime's clock read at receipt,
+    /// so a step of the wall clock (ntpd, timesyncd) is followed from the next frame on; a
+    /// frame captured before a step and received after it is judged stale or future.
+    #[default]
+    Companion,
+    /// Another machine's clock: offset and drift estimated from the receipt times
+    /// (`clock::ClockMap`: lower envelope, steps confirmed), which maps capture times late
+    /// by the smallest latency seen.
+    Estimated,
 }
 
 impl Default for DetectionConfig {
@@ -230,6 +249,7 @@ impl Default for DetectionConfig {
             classes: Vec::new(),
             warn_interval_s: 5.0,
             channel_capacity: 16,
+            capture_clock: CaptureClock::Companion,
         }
     }
 }

@@ -18,7 +18,7 @@ use std::sync::{Arc, Mutex};
 use tokio::net::UdpSocket;
 use tokio::sync::mpsc;
 
-use super::{DetectionConfig, DetectionCounters, Frame, Validator};
+use super::{DetectionConfig, DetectionCounters, Frame, Receipt, Validator};
 use crate::camera::Intrinsics;
 use crate::link::connection::unix_now_s;
 
@@ -68,12 +68,12 @@ impl UdpSource {
 
     /// One datagram: `Some(frame)` if it validates, `None` if it was dropped (counted).
     pub async fn recv_one(&mut self) -> std::io::Result<Option<Frame>> {
-        self.recv_one_with(unix_now_s).await
+        self.recv_one_with(|| Receipt::same_clock(unix_now_s())).await
     }
 
-    /// As `recv_one`, with the receipt time from `now()` (the runtime's clock), read when
-    /// the datagram is in.
-    pub async fn recv_one_with(&mut self, now: impl Fn() -> f64) -> std::io::Result<Option<Frame>> {
+    /// As `recv_one`, with the receipt from `now()` (the runtime's clock and the wall
+    /// clock's offset from it), read when the datagram is in.
+    pub async fn recv_one_with(&mut self, now: impl Fn() -> Receipt) -> std::io::Result<Option<Frame>> {
         let n = match self.socket.recv_from(&mut self.buf).await {
             Ok((n, _peer)) => n,
             Err(e) if matches!(e.kind(), std::io::ErrorKind::ConnectionReset | std::io::ErrorKind::ConnectionRefused) => {
@@ -82,7 +82,7 @@ impl UdpSource {
             }
             Err(e) => return Err(e),
         };
-        Ok(self.validator.datagram(&self.buf[..n], now()).ok())
+        Ok(self.validator.datagram_at(&self.buf[..n], now()).ok())
     }
 
     /// The next datagram that validates.

@@ -50,7 +50,7 @@ use crate::controller::{ControllerConfig, Envelope, EnvelopeConfig, Ibvs, Setpoi
 use crate::detection::Frame;
 use crate::estimator::{Estimate, EstimatorConfig, TargetEstimator};
 use crate::geometry::{CameraMount, VehicleState};
-use crate::link::flavour::{Autopilot, ModeRequest};
+use crate::link::flavour::{Autopilot, ModeRequest, Unsupported, Vehicle};
 use crate::link::vehicle::{VehicleConfig, VehicleTracker};
 use crate::runtime::config::{CommandMode, RunConfig, RuntimeConfig};
 use crate::runtime::supervisor::{self, Command, Engagement, ModeGoal, Phase, Status, Supervisor, VehicleMode};
@@ -149,8 +149,8 @@ pub enum Notice {
     Resumed,
     /// The measured telemetry rate was below what was asked: asked again.
     TelemetryLow { measured_hz: f64 },
-    /// The autopilot or vehicle type cannot be commanded.
-    Unsupported(&'static str),
+    /// The autopilot or vehicle type cannot be commanded (refused at identification).
+    Unsupported(Unsupported),
 }
 
 impl std::fmt::Display for Notice {
@@ -163,7 +163,7 @@ impl std::fmt::Display for Notice {
             Notice::Holding(HoldReason::Controller(e)) => write!(f, "boxtrack: controller {e:?}, holding"),
             Notice::Resumed => write!(f, "boxtrack: tracking setpoints resumed"),
             Notice::TelemetryLow { measured_hz } => write!(f, "boxtrack: telemetry {measured_hz:.0} Hz, re-asking"),
-            Notice::Unsupported(what) => write!(f, "boxtrack: {what}"),
+            Notice::Unsupported(why) => write!(f, "boxtrack: {why}"),
         }
     }
 }
@@ -403,16 +403,23 @@ impl FlightCore {
     }
 
     fn on_heartbeat(&mut self, now: f64, custom_mode: u32, base_mode: MavModeFlag, out: &mut Actions) {
-        let Some(autopilot) = self.vehicle.heartbeat().and_then(|h| h.autopilot) else {
-            self.say_unsupported("autopilot is neither PX4 nor ArduPilot; set [autopilot] flavour", out);
-            return;
+        let Some(identified) = self.vehicle.heartbeat().map(|h| h.identify()) else { return };
+        let vehicle = match identified {
+            Ok(v) => v,
+            Err(why) => {
+                // Refused at identification: the supervisor never hears of this vehicle, so
+                // nothing is ever streamed to it.
+                self.say_unsupported(why, out);
+                return;
+            }
         };
+        let autopilot = vehicle.autopilot;
         if self.autopilot != Some(autopilot) && self.set_autopilot(autopilot).is_err() {
             return;
         }
         let was_waiting = self.sup.phase() == Phase::WaitingForLink;
         let armed = base_mode.contains(MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED);
-        let sup = self.sup.handle(now, supervisor::Event::Heartbeat { mode: vehicle_mode(autopilot, custom_mode), armed });
+        let sup = self.sup.handle(now, supervisor::Event::Heartbeat { mode: vehicle_mode(vehicle, custom_mode), armed });
         if was_waiting && self.sup.phase() != Phase::WaitingForLink {
             // Identified, or back after a link loss: ask for what the core needs.
             self.request_streams(now, out);
@@ -423,10 +430,10 @@ impl FlightCore {
         self.perform(now, &sup, false, out);
     }
 
-    fn say_unsupported(&mut self, what: &'static str, out: &mut Actions) {
+    fn say_unsupported(&mut self, why: Unsupported, out: &mut Actions) {
         if !self.unsupported_said {
             self.unsupported_said = true;
-            out.push(Action::Notice(Notice::Unsupported(what)));
+            out.push(Action::Notice(Notice::Unsupported(why)));
         }
     }
 
@@ -689,13 +696,14 @@ impl FlightCore {
     }
 }
 
-/// The supervisor's view of a `custom_mode`.
-pub fn vehicle_mode(autopilot: Autopilot, custom_mode: u32) -> VehicleMode {
-    if autopilot.is_commandable(custom_mode) {
+/// The supervisor's view of a `custom_mode` of `vehicle` (its class decides the numbers:
+/// ArduPilot's 4 is GUIDED on a Copter, HOLD on a Rover).
+pub fn vehicle_mode(vehicle: Vehicle, custom_mode: u32) -> VehicleMode {
+    if vehicle.is_commandable(custom_mode) {
         VehicleMode::Guided
-    } else if custom_mode == autopilot.custom_mode_for(ModeRequest::Land) {
+    } else if Some(custom_mode) == vehicle.custom_mode_for(ModeRequest::Land) {
         VehicleMode::Land
-    } else if custom_mode == autopilot.custom_mode_for(ModeRequest::Rtl) {
+    } else if Some(custom_mode) == vehicle.custom_mode_for(ModeRequest::Rtl) {
         VehicleMode::Return
     } else {
         VehicleMode::Other(custom_mode)

@@ -27,9 +27,9 @@ use super::config::RunConfig;
 use super::supervisor::{Command, Engagement, ModeGoal, Phase};
 use crate::config::ConfigError;
 use crate::detection::udp::UdpSource;
-use crate::detection::{DetectionCounters, DetectionSource, Frame as DetFrame, Validator};
+use crate::detection::{DetectionCounters, DetectionSource, Frame as DetFrame, Receipt, Validator};
 use crate::flight::{Action, CoreConfig, Event, FlightCore, SetpointOut};
-use crate::link::connection::{self, unix_now_us, unix_us_to_s, LinkError, LinkRx, LinkTx, Verdict};
+use crate::link::connection::{self, unix_now_s, unix_now_us, unix_us_to_s, LinkError, LinkRx, LinkTx, Verdict};
 use crate::link::dialect::{self as apm, MavMessage, CAMERA_TRACKING_IMAGE_STATUS_DATA, HOME_POSITION_DATA};
 use crate::link::flavour::ModeRequest;
 use crate::link::messages;
@@ -242,7 +242,7 @@ enum Detections {
 impl Detections {
     /// The next datagram, validated at the core's time `now()`: `Some(frame)` if it passed.
     /// Cancel-safe; never completes for the camera source.
-    async fn recv(&mut self, now: impl Fn() -> f64) -> std::io::Result<Option<DetFrame>> {
+    async fn recv(&mut self, now: impl Fn() -> Receipt) -> std::io::Result<Option<DetFrame>> {
         match self {
             Detections::Udp(s) => s.recv_one_with(now).await,
             Detections::Camera(_) => std::future::pending().await,
@@ -282,6 +282,13 @@ impl CoreClock {
 
     fn now_s(&self) -> f64 {
         unix_us_to_s(self.now_us())
+    }
+
+    /// Now, with the wall clock's offset from the core's clock (it changes when the wall
+    /// clock is stepped; detection capture times are mapped with it).
+    fn receipt(&self) -> Receipt {
+        let t_s = self.now_s();
+        Receipt { t_s, wall_minus_runtime_s: unix_now_s() - t_s }
     }
 
     fn boot_ms(&self) -> u32 {
@@ -361,7 +368,7 @@ impl Live {
                     Ok(v) => self.on_verdict(v).await?,
                     Err(e) => break Some(e),
                 },
-                f = self.detections.recv(|| clock.now_s()) => match f {
+                f = self.detections.recv(|| clock.receipt()) => match f {
                     Ok(Some(frame)) => self.on_detection_frame(frame).await?,
                     Ok(None) => {}
                     Err(e) => tracing::warn!("detection socket: {e}"),
