@@ -19,9 +19,9 @@ use std::path::PathBuf;
 use std::process::Command;
 
 use boxtrack::camera::Intrinsics;
-use boxtrack::estimator::config::AreaMeasurement;
+use boxtrack::estimator::config::{AreaMeasurement, AreaNoise, Shape};
 use boxtrack::estimator::synthetic::{stream, SyntheticConfig};
-use boxtrack::estimator::trace::{record, TracedStep};
+use boxtrack::estimator::trace::{record, record_replay, TracedStep};
 use boxtrack::estimator::EstimatorConfig;
 use boxtrack::geometry::{CameraMount, Frame};
 
@@ -47,11 +47,15 @@ fn python() -> String {
 }
 
 fn run_python(input: &str, tag: &str) -> Vec<Vec<f64>> {
+    run_script("filterpy_ukf.py", input, tag)
+}
+
+fn run_script(name: &str, input: &str, tag: &str) -> Vec<Vec<f64>> {
     let dir = std::env::temp_dir().join(format!("boxtrack-golden-{}-{tag}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let (inp, outp) = (dir.join("in.txt"), dir.join("out.txt"));
     std::fs::write(&inp, input).unwrap();
-    let script = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/golden/filterpy_ukf.py");
+    let script = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/golden").join(name);
     let py = python();
     let probe = Command::new(&py).args(["-c", "import filterpy, numpy"]).output();
     match probe {
@@ -62,9 +66,11 @@ fn run_python(input: &str, tag: &str) -> Vec<Vec<f64>> {
         ),
     }
     let o = Command::new(&py).arg(&script).arg(&inp).arg(&outp).output().unwrap();
-    assert!(o.status.success(), "filterpy_ukf.py failed:\n{}", String::from_utf8_lossy(&o.stderr));
+    assert!(o.status.success(), "{name} failed:\n{}", String::from_utf8_lossy(&o.stderr));
     let text = std::fs::read_to_string(&outp).unwrap();
-    std::fs::remove_dir_all(&dir).ok();
+    if std::env::var_os("BOXTRACK_GOLDEN_KEEP").is_none() {
+        std::fs::remove_dir_all(&dir).ok();
+    }
     text.lines().map(|l| l.split_whitespace().map(|t| t.parse::<f64>().unwrap()).collect()).collect()
 }
 
@@ -117,4 +123,92 @@ fn matches_filterpy_with_adaptive_q_in_the_camera_frame_measuring_sqrt_area() {
 #[test]
 fn matches_filterpy_with_the_paper_defaults() {
     compare(EstimatorConfig::paper(), "paper-defaults");
+}
+
+// ---------------------------------------------------------------------------------------
+// The oracle for the default filter (`tests/golden/filterpy_default.py`, trace v2).
+
+/// Runs `cfg` over the golden stream with a burst of shifted boxes (so that
+/// `reinit_after_rejected` fires) and replays it through the oracle.
+const TOL_DEFAULT: f64 = 1e-3;
+
+fn compare_default(cfg: EstimatorConfig, scene: SyntheticConfig, tag: &str) {
+    let k = Intrinsics::default();
+    let mut samples = stream(&scene, &k, &CameraMount::default());
+    // 16 frames of boxes 80 px off: the gate rejects them until the filter re-initialises
+    // from one, then rejects the true boxes after the burst until it re-initialises again.
+    for s in &mut samples[1300..1316] {
+        if let Some(b) = s.bbox.as_mut() {
+            b.x0 += 80.0;
+            b.x1 += 80.0;
+        }
+    }
+    let (input, rust) = record_replay(&cfg, &k, &CameraMount::default(), &samples).unwrap();
+    let count = |f: u8| rust.iter().filter(|s| s.fusion == f).count();
+    println!("{tag}: fusion counts none {} fused {} rejected {} reinit {}", count(0), count(1), count(2), count(3));
+    assert!(count(0) > 50 && count(1) > 1500 && count(2) > 15 && count(3) >= 1, "dropouts, gating and re-initialisation must be covered");
+    let q_moved = rust.iter().filter(|s| s.q.iter().zip(cfg.q0_diag.iter()).any(|(q, q0)| q != q0)).count();
+    assert!(q_moved > 1000, "nis_scale must be active for most of the stream ({q_moved} steps)");
+    let py = run_script("filterpy_default.py", &input, tag);
+    assert_eq!(py.len(), rust.len());
+    let (mut worst_x, mut worst_P, mut worst_q, mut worst_z, mut worst_reinit) = (0.0f64, 0.0f64, 0.0f64, 0.0f64, 0.0f64);
+    for (k, (r, p)) in rust.iter().zip(py.iter()).enumerate() {
+        let (px, pP, pq, prior) = (&p[0..9], &p[9..90], &p[90..99], &p[101..110]);
+        assert_eq!(r.fusion as f64, p[99], "{tag}: fusion decision differs at step {k} (Rust NIS {}, oracle {})", r.nis, p[100]);
+        if r.fusion == 1 || r.fusion == 2 {
+            assert!((r.nis - p[100]).abs() <= TOL_DEFAULT * r.nis.max(1.0), "{tag}: nis at step {k}: {} vs {}", r.nis, p[100]);
+        }
+        if r.fusion == 3 {
+            worst_reinit = worst_reinit.max(p[116]);
+        }
+        match r.measured_box {
+            Some((z, rd)) => {
+                for i in 0..3 {
+                    worst_z = worst_z.max((z[i] - p[110 + i]).abs() / z[i].abs().max(rd[i].sqrt()));
+                    worst_z = worst_z.max((rd[i] - p[113 + i]).abs() / rd[i]);
+                }
+            }
+            None => assert!(p[110].is_nan(), "{tag}: the oracle mapped a box the Rust did not use at step {k}"),
+        }
+        let (rx, rP, rq) = (r.x.as_slice(), r.P.transpose(), r.q.as_slice());
+        let rP = rP.as_slice();
+        for i in 0..9 {
+            let scale = rx[i].abs().max(rP[i * 9 + i].sqrt());
+            worst_x = worst_x.max((rx[i] - px[i]).abs() / scale);
+            worst_q = worst_q.max((rq[i] - pq[i]).abs() / rq[i]);
+            for j in 0..9 {
+                worst_P = worst_P.max((rP[i * 9 + j] - pP[i * 9 + j]).abs() / (prior[i] * prior[j]).sqrt());
+            }
+        }
+    }
+    println!(
+        "{tag}: worst relative difference x {worst_x:.2e}, P {worst_P:.2e}, Q {worst_q:.2e}, measured box {worst_z:.2e}, \
+         re-initialisation {worst_reinit:.2e} over {} steps",
+        rust.len()
+    );
+    assert!(
+        worst_x < TOL_DEFAULT && worst_P < TOL_DEFAULT && worst_q < TOL_DEFAULT && worst_z < TOL_DEFAULT && worst_reinit < TOL_DEFAULT,
+        "{tag}: x {worst_x:e} P {worst_P:e} Q {worst_q:e} box {worst_z:e} reinit {worst_reinit:e}"
+    );
+}
+
+fn golden_scene() -> SyntheticConfig {
+    SyntheticConfig { steps: 2500, dropout_prob: 0.1, outlier_every: 97, tilt_amplitude_rad: 0.08, ..SyntheticConfig::default() }
+}
+
+#[test]
+fn the_default_filter_matches_its_filterpy_oracle() {
+    compare_default(EstimatorConfig::default(), golden_scene(), "default");
+}
+
+/// What `configs/scenarios/*.toml` fly: the default with the box model, edge-noise area R,
+/// 2 px² centre variances and no camera-position fusion while coasting.
+#[test]
+fn the_flown_filter_matches_its_filterpy_oracle() {
+    let mut cfg = EstimatorConfig { r_area: AreaNoise::EdgeNoise, edge_noise_px: 2.0, coast_fuse_rc: false, ..EstimatorConfig::default() };
+    cfg.r_diag[0] = 2.0;
+    cfg.r_diag[1] = 2.0;
+    cfg.target.shape = Shape::Box;
+    let scene = SyntheticConfig { edge_noise_px: 2.0, target: cfg.target, ..golden_scene() };
+    compare_default(cfg, scene, "flown");
 }

@@ -89,8 +89,9 @@ pub struct StepReport {
     pub innovation: Option<Innovation>,
     /// Whether Q came from the adaptive estimate (rather than Q0) this step.
     pub q_adapted: bool,
-    /// What the filter was fed this step (absent at initialisation and resets): enough to
-    /// replay the step through another implementation of the same filter.
+    /// What the filter was fed this step (absent at initialisation and resets; present at a
+    /// re-initialisation after rejected boxes, for the step that rejected the last one):
+    /// enough to replay the step through another implementation of the same filter.
     pub inputs: Option<StepInputs>,
 }
 
@@ -105,6 +106,12 @@ pub struct StepInputs {
     pub r_c_ned_m: Vector3<f64>,
     /// The box as measured in the estimator frame, if there was a usable one.
     pub measured_box: Option<BoxMeasurement>,
+    /// Real camera → estimator frame at the measurement (`geometry::R_ec`).
+    pub R_ec: Rotation3<f64>,
+    /// The box model's heading (NED yaw of the length axis, rad) and its standard deviation
+    /// (rad) used this step (set but unused with the flat model).
+    pub heading_rad: f64,
+    pub heading_std_rad: f64,
 }
 
 /// Counts of everything that happened, for the records and the tests.
@@ -559,7 +566,15 @@ impl TargetEstimator {
         let nu_rc = r_c - Vector3::new(mp.z[3], mp.z[4], mp.z[5]);
         Ok(Advance {
             track: next,
-            inputs: StepInputs { motion, R_ne: pose.kin.R_ne, r_c_ned_m: r_c, measured_box: meas.copied() },
+            inputs: StepInputs {
+                motion,
+                R_ne: pose.kin.R_ne,
+                r_c_ned_m: r_c,
+                measured_box: meas.copied(),
+                R_ec: pose.R_ec,
+                heading_rad: track.heading_rad,
+                heading_std_rad: track.heading_std_rad,
+            },
             fusion,
             innovation: Innovation { z_pred: mp.z, S: mp.Pzz + R_full, nu_box, nu_rc },
             q_sample,
@@ -690,7 +705,9 @@ impl TargetEstimator {
         // The heading is measured afresh from where the target was found.
         self.track = Some(track);
         self.counters.initialisations += 1;
-        StepReport { t_s: pose.t_s, dt_s: 0.0, fusion: Fusion::Initialised { after_reset: reason }, innovation: None, q_adapted: adv.q_adapted, inputs: None }
+        // The inputs of the step that led here (predict and the rejected box), so a replay can
+        // follow the decision.
+        StepReport { t_s: pose.t_s, dt_s: 0.0, fusion: Fusion::Initialised { after_reset: reason }, innovation: None, q_adapted: adv.q_adapted, inputs: Some(adv.inputs) }
     }
 
     /// The box model's heading and its standard deviation. Three regimes:
