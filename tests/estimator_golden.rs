@@ -1,6 +1,7 @@
 #![allow(non_snake_case)]
 //! Golden test: the estimator against filterpy's `UnscentedKalmanFilter` +
-//! `MerweScaledSigmaPoints` on the paper's flat model (`tests/golden/filterpy_ukf.py`).
+//! `MerweScaledSigmaPoints` on the paper's flat model (`tests/golden/filterpy_ukf.py`), and an
+//! oracle for the default filter (below).
 //!
 //! Rust runs a ≥ 2000-step synthetic stream (dropouts, so partial updates happen; outliers,
 //! so the gate rejects some boxes; tilt, so the level frame's mapping is exercised), writes
@@ -14,6 +15,36 @@
 //! The worst difference against the posterior's own scale is printed as well.
 //!
 //! Without filterpy the test FAILS (run `bash .ci/run`, which builds `sitl/.venv`).
+//!
+//! # The oracle for the default filter (`the_default_filter_…`, `the_flown_filter_…`)
+//!
+//! `EstimatorConfig::default()` (flat model, level frame, structured Q, `nis_scale`, NIS gate,
+//! re-initialisation after 10 rejected boxes, camera position fused while coasting) and the
+//! configuration `configs/scenarios/*.toml` fly (the same with the 3-D box model, edge-noise
+//! area R, 2 px² centre variances, no camera-position fusion while coasting) are replayed
+//! through `tests/golden/filterpy_default.py` (trace v2, `trace::record_replay`) over the golden
+//! stream with dropouts, single outliers and one burst of 16 shifted boxes (two
+//! re-initialisations each).
+//!
+//! Checked against an independent reference — filterpy's sigma points, transforms and
+//! update, with everything else written in numpy from its definition: the process model
+//! (paper eq. `dynamic`, RK4), the structured (or diagonal) Q at the prior mean, the
+//! `nis_scale` rule (fading NIS mean, integrator, clip), the measured box's mapping into the
+//! estimator frame (rotation of the centre, 1/q3³ on the area, de-roll for the flat model),
+//! the box rows of h (flat closed form, or the bounding box of the 8 projected corners), R
+//! (fixed or from edge noise, plus the heading term `J Jᵀ σ_ψ²` of the box model), the NIS
+//! gate decision, what is fused with and without a box, and the re-initialisation decision
+//! (after `reinit_after_rejected` rejections in a row). Compared each step: the decision,
+//! NIS, x, P, Q per reference step, the measured box and its detector variances.
+//!
+//! Held fixed (taken from the Rust through the trace, for want of a meaningful independent
+//! reference: they are the tracker's own heuristics or frame bookkeeping): the camera motion
+//! over each interval and the frames (`R_ne`, `w_e`, `v_c`, `r_c`, `R_ec`), the box model's
+//! heading and its σ (derived from the track's travel), the initial belief, and the belief
+//! after a re-initialisation — of which the oracle checks what the definition fixes: the
+//! velocity block kept, `r_q = r_c + R_ne [x1, x2, 1]/x3`, and (flat) the features from the
+//! box. The central-difference step of the heading term (0.01 rad) is a constant of the
+//! definition, restated in the script.
 
 use std::path::PathBuf;
 use std::process::Command;
@@ -130,7 +161,20 @@ fn matches_filterpy_with_the_paper_defaults() {
 
 /// Runs `cfg` over the golden stream with a burst of shifted boxes (so that
 /// `reinit_after_rejected` fires) and replays it through the oracle.
-const TOL_DEFAULT: f64 = 1e-3;
+/// Agreement for the default filter, in the same per-element relative measure as `TOL`.
+/// Looser than the paper's 1e-9 because rounding is amplified more: the structured Q gives
+/// the target position no noise of its own, so right after an initialisation the prior's
+/// correlation matrix has a condition number up to 6e4 (default) / 1.6e5 (flown), against
+/// ≈ 60 at the median, and the fixed 500 px⁴ area R (default) shrinks x3's variance by ~10⁶
+/// in one update. Measured: Rust against the oracle 1.4e-9 (x) / 4.2e-10 (P) worst over
+/// 2,499 steps (default), 2.1e-10 / 6.5e-10 (flown); and the oracle against ITSELF with x0
+/// and P0 perturbed by one ulp, 2.5e-10 (default) / 1e-11 (flown) — that is the rounding
+/// floor of two exact implementations. 1e-7 is 70× the worst measured; the smallest model
+/// error tried moves the NIS within the first steps by ≥ 9e-5 relative (edge-noise R 1% high:
+/// 9e-5; `nis_scale` gain 1% high: 2.5e-4 at its first adaptation; heading-term step 0.02
+/// instead of 0.01: 7e-3; heading rotation sign flipped, in either implementation: 1e-1),
+/// three orders above the tolerance, each of which fails the test.
+const TOL_DEFAULT: f64 = 1e-7;
 
 fn compare_default(cfg: EstimatorConfig, scene: SyntheticConfig, tag: &str) {
     let k = Intrinsics::default();
