@@ -280,8 +280,11 @@ class Replay:
             self.rejected_in_row += 1
         k = int(c["reinit_after_rejected"])
         if fusion == 2 and k > 0 and self.rejected_in_row >= k:
-            # The Rust's re-initialisation: its box's NIS does not enter the nis_scale mean
-            # (the step is not committed; see the report of the golden test).
+            # As the Rust does, NOT as adaptive_q.rs documents ("every box counts, fused or
+            # gated out"): the box that triggers the re-initialisation does not enter the
+            # nis_scale mean, because tracker.rs `step` hands the step to `reinit_from_box`,
+            # which never calls `commit` (where `push_nis` is). Pushing it here makes the two
+            # differ from the next adaptation on (NIS 28.85 vs 28.44 at step 169, default).
             fusion = 3
             self.rejected_in_row = 0
             if rec["reinit"] is not None:
