@@ -344,6 +344,10 @@ impl FlightCore {
         &self.target
     }
 
+    pub fn controller(&self) -> &Ibvs {
+        &self.ibvs
+    }
+
     pub fn counters(&self) -> CoreCounters {
         self.counters
     }

@@ -108,6 +108,11 @@ impl TargetTrack {
         self.estimator.estimate()
     }
 
+    /// The estimate the last setpoint acted on (the shadow's), else the filter's.
+    pub fn estimate_now(&self) -> Option<Estimate> {
+        self.shadow.as_ref().and_then(|s| s.estimate()).or_else(|| self.estimator.estimate())
+    }
+
     /// Forgets the target (the next box initialises afresh).
     pub fn reset(&mut self) {
         self.estimator.reset();
@@ -196,6 +201,11 @@ impl TargetTrack {
     /// `Err` if the shadow could not step; `Ok(None)` if there is no estimate.
     pub fn estimate_at(&mut self, t_s: f64, vehicle: &VehicleState) -> Result<Option<Estimate>, EstimatorError> {
         let Some(shadow) = self.shadow.as_mut() else { return Ok(None) };
+        if shadow.estimate().is_some_and(|e| e.t_s >= t_s) {
+            // Already at `t_s` (a box's own setpoint): stepping again would fuse the camera
+            // position a second time at the same instant.
+            return Ok(shadow.estimate());
+        }
         if let Err(e) = shadow.step(t_s, vehicle, None) {
             self.counters.shadow_failures += 1;
             return Err(e);

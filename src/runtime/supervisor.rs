@@ -481,12 +481,13 @@ impl Supervisor {
         self.update_target_phase(now_s, out);
         self.progress_engagement(now_s, out);
         self.progress_lost_action(now_s, out);
-        // While boxes drive the stream (one within the last 1.25 periods) the tick only keeps
-        // house; it sends when they pause, and never right after another setpoint.
+        // Boxes send at once (latency); the tick fills in: it sends when no setpoint went
+        // out for 0.75 of a period, so a dropped frame costs at most that much of the stream
+        // (a detector in phase with the tick is never doubled; one slightly ahead of it
+        // may be, for a stream of at most twice the control rate).
         let period = self.control_period_s;
-        let boxes_driving = self.last_box_setpoint_s.is_some_and(|t| now_s - t < 1.25 * period);
-        let recent = self.last_setpoint_s.is_some_and(|t| now_s - t < 0.5 * period);
-        if recent || boxes_driving {
+        let recent = self.last_setpoint_s.is_some_and(|t| now_s - t < 0.75 * period);
+        if recent {
             return;
         }
         if self.commanding() {

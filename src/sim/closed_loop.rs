@@ -1,33 +1,46 @@
-//! The closed loop, in-process: world → detector → estimator → controller → envelope →
-//! vehicle, one pass per control tick, deterministic for a seed.
+//! The closed loop, in-process: world → detector → the flight core → vehicle, one pass per
+//! control tick, deterministic for a seed.
 //!
-//! Owns: the order of operations of a simulated run and the variant switches the command
-//! line offers (frame, adaptive or constant Q, Q0 scale, DOF set, shape model). Must never:
-//! change the estimator or controller behind their public interfaces — what runs here is
-//! what `run` flies.
+//! Owns: the order of operations of a simulated run, the simulated autopilot's messages and
+//! the operator's handover, and the variant switches the command line offers (frame,
+//! adaptive or constant Q, Q0 scale, DOF set, shape model). Must never: decide anything the
+//! flight core decides — selection, gating, coasting, lost, holds, limits: this module
+//! drives `flight::FlightCore`, the very object `run` drives, so the envelope measures what
+//! flies.
 //!
 //! # One tick at time t (control rate; a camera frame every `control_hz / camera_hz` ticks)
-//! 1. Truth: the target's state at t, the vehicle's state at t (the capture pose).
-//! 2. On a frame, the detector's result through the real camera at that pose.
-//! 3. `TargetEstimator::step(t, vehicle, box)` — without a box (dropout, occlusion, lost,
-//!    or a tick between frames) the same step runs on prediction and the camera position.
-//! 4. With an estimate, `Ibvs::command` then `Envelope::limit`; without one (before the first
-//!    box, or after the filter dropped its state), `Envelope::hold`. Setpoints never stop.
-//! 5. The vehicle follows the setpoint for one tick of physics sub-steps.
+//! 1. Truth: the target's state at t, the vehicle's state at t.
+//! 2. The autopilot's telemetry of that state (ATTITUDE_QUATERNION, LOCAL_POSITION_NED,
+//!    stamped `time_boot_ms`), and each second a HEARTBEAT in offboard; at t = 0 a
+//!    heartbeat in position mode, the operator's switch to offboard, and HOME_POSITION.
+//! 3. On a frame, the detector's result through the real camera at that pose, as a
+//!    detection frame captured at t (one box, or none).
+//! 4. The control tick. The setpoint of steps 3–4 (a box's, or the tick's) is flown.
+//! 5. The vehicle follows it for one tick of physics sub-steps.
 
 use std::time::Instant;
 
+use mavlink::dialects::ardupilotmega::{
+    MavAutopilot, MavMessage, MavModeFlag, MavState, MavType, ATTITUDE_QUATERNION_DATA, HEARTBEAT_DATA,
+    HOME_POSITION_DATA, LOCAL_POSITION_NED_DATA,
+};
 use nalgebra::Vector3;
 
 use crate::config::ConfigError;
-use crate::controller::{ControllerConfig, DofSet, Envelope, EnvelopeConfig, Ibvs, Setpoint};
+use crate::controller::body_rate::BodyRateConfig;
+use crate::controller::{ControllerConfig, DofSet, EnvelopeConfig, Setpoint};
+use crate::detection::{Candidate, Frame, TimeSource};
 use crate::estimator::config::Shape;
-use crate::estimator::{EstimatorConfig, Fusion, TargetEstimator};
-use crate::geometry::Frame;
+use crate::estimator::EstimatorConfig;
+use crate::flight::{Action, Actions, CoreConfig, Event, FlightCore, SetpointOut};
+use crate::geometry::{Frame as EstFrame, VehicleState};
+use crate::link::flavour::{px4, px4_custom_mode, Autopilot};
+use crate::runtime::config::RuntimeConfig;
 use crate::sim::metrics::{nees_block, nees_world, summarise, true_state, Metrics, Sample};
 use crate::sim::scenario::Scenario;
 use crate::sim::vehicle::Multirotor;
 use crate::sim::world::{CameraPose, Detector, TargetBody};
+use crate::tlog::records::FusionCode;
 
 /// Variants of a run, on top of the scenario's own configuration.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
@@ -35,7 +48,7 @@ pub struct Variant {
     /// Seed (None: the scenario's).
     pub seed: Option<u64>,
     /// Estimator frame (None: the scenario's `[estimator] frame`).
-    pub frame: Option<Frame>,
+    pub frame: Option<EstFrame>,
     /// Turn adaptive Q off (constant Q = Q0).
     pub constant_q: bool,
     /// Scale Q0 by this factor (None: 1).
@@ -53,8 +66,8 @@ impl Variant {
     pub fn label(&self, est: &EstimatorConfig) -> String {
         let q = if est.adaptive_q.enabled { "adaptive-Q" } else { "constant-Q" };
         let frame = match est.frame {
-            Frame::Level => "level",
-            Frame::Camera => "camera",
+            EstFrame::Level => "level",
+            EstFrame::Camera => "camera",
         };
         let mut s = format!("{q} {frame}");
         if let Some(k) = self.q0_scale.filter(|k| *k != 1.0) {
@@ -133,18 +146,115 @@ pub enum RunError {
     Config(#[from] ConfigError),
 }
 
+/// The simulated autopilot's boot clock reads this at t = 0 (ms; never 0, which means
+/// "no time" in MAVLink).
+const BOOT_MS_AT_START: u32 = 10_000;
+
+/// The flight core of a scenario: `run`'s defaults, at the scenario's control rate, PX4,
+/// velocity mode, no stream requests (the simulated autopilot streams every tick).
+pub fn core_config(scenario: &Scenario, setup: &Setup) -> CoreConfig {
+    let runtime = RuntimeConfig { control_rate_hz: scenario.rates.control_hz, ..RuntimeConfig::default() };
+    CoreConfig {
+        runtime,
+        intrinsics: scenario.camera,
+        mount: scenario.mount.mount(),
+        estimator: setup.estimator,
+        controller: setup.controller,
+        envelope: setup.envelope,
+        body_rate: BodyRateConfig::default(),
+        autopilot: Some(Autopilot::Px4),
+        telemetry_rate_hz: 0.0,
+    }
+}
+
+/// What the simulated autopilot says about a vehicle state at `t_s`.
+fn telemetry(t_s: f64, vs: &VehicleState) -> [MavMessage; 2] {
+    let time_boot_ms = BOOT_MS_AT_START + (t_s * 1e3).round() as u32;
+    let q = vs.q_nb.quaternion();
+    let w = vs.w_b_radps;
+    [
+        MavMessage::ATTITUDE_QUATERNION(ATTITUDE_QUATERNION_DATA {
+            time_boot_ms,
+            q1: q.w as f32,
+            q2: q.i as f32,
+            q3: q.j as f32,
+            q4: q.k as f32,
+            rollspeed: w.x as f32,
+            pitchspeed: w.y as f32,
+            yawspeed: w.z as f32,
+            ..Default::default()
+        }),
+        MavMessage::LOCAL_POSITION_NED(LOCAL_POSITION_NED_DATA {
+            time_boot_ms,
+            x: vs.r_ned_m.x as f32,
+            y: vs.r_ned_m.y as f32,
+            z: vs.r_ned_m.z as f32,
+            vx: vs.v_ned_mps.x as f32,
+            vy: vs.v_ned_mps.y as f32,
+            vz: vs.v_ned_mps.z as f32,
+        }),
+    ]
+}
+
+fn heartbeat(custom_mode: u32) -> MavMessage {
+    MavMessage::HEARTBEAT(HEARTBEAT_DATA {
+        custom_mode,
+        mavtype: MavType::MAV_TYPE_QUADROTOR,
+        autopilot: MavAutopilot::MAV_AUTOPILOT_PX4,
+        base_mode: MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED,
+        system_status: MavState::MAV_STATE_ACTIVE,
+        mavlink_version: 3,
+    })
+}
+
+fn home_position(home_ned_m: &Vector3<f64>) -> MavMessage {
+    MavMessage::HOME_POSITION(HOME_POSITION_DATA {
+        x: home_ned_m.x as f32,
+        y: home_ned_m.y as f32,
+        z: home_ned_m.z as f32,
+        q: [1.0, 0.0, 0.0, 0.0],
+        ..Default::default()
+    })
+}
+
+/// The core's microseconds for a simulated time.
+fn t_us(t_s: f64) -> u64 {
+    (t_s * 1e6).round() as u64
+}
+
+/// What the core did in one tick that the metrics read.
+#[derive(Default)]
+struct TickView {
+    setpoint: Option<SetpointOut>,
+    nis: Option<(f64, usize)>,
+    resets: u64,
+}
+
+impl TickView {
+    fn read(&mut self, actions: &Actions) {
+        for a in actions.iter() {
+            match a {
+                Action::Setpoint { out, .. } => self.setpoint = Some(*out),
+                Action::RecordEstimate { nis: Some(nis), code: FusionCode::Fused | FusionCode::RejectedNis, .. } => {
+                    self.nis = Some((*nis, 3));
+                }
+                Action::RecordReset => self.resets += 1,
+                _ => {}
+            }
+        }
+    }
+}
+
 /// Runs a scenario to its end. `progress` is called now and then with the fraction done.
 pub fn run(scenario: &Scenario, variant: &Variant, progress: &mut dyn FnMut(f64)) -> Result<RunOutput, RunError> {
     let wall = Instant::now();
     let setup = Setup::new(scenario, variant)?;
     let mount = scenario.mount.mount();
     let k = scenario.camera;
-    let mut estimator = TargetEstimator::new(setup.estimator, k, mount)?;
-    let mut ibvs = Ibvs::new(setup.controller)?;
+    let mut core = FlightCore::new(core_config(scenario, &setup))?;
     if setup.reverse_angle_law {
-        ibvs = ibvs.with_reversed_angle_law();
+        core = core.with_reversed_angle_law();
     }
-    let mut envelope = Envelope::new(setup.envelope)?;
     let trajectory = scenario.trajectory();
     let size = scenario.target.size();
     let ground_d = scenario.target.ground_d_m;
@@ -159,34 +269,54 @@ pub fn run(scenario: &Scenario, variant: &Variant, progress: &mut dyn FnMut(f64)
     let rates = &scenario.rates;
     let dt_s = 1.0 / rates.control_hz;
     let ticks_per_frame = rates.ticks_per_frame() as usize;
+    let ticks_per_heartbeat = (rates.control_hz.round() as usize).max(1);
     let substeps = rates.physics_substeps;
     let dt_phys_s = dt_s / substeps as f64;
     let n_ticks = (scenario.duration_s * rates.control_hz).round() as usize;
     let (w, h) = (k.width_px as f64, k.height_px as f64);
     let mut samples = Vec::with_capacity(n_ticks);
     let report_every = (n_ticks / 100).max(1);
+    let mut resets_by_core = 0;
+    let mut flown = Setpoint::HOLD;
+
+    // The operator's handover: position mode, then offboard (an edge), and home.
+    let offboard = px4_custom_mode(px4::MAIN_OFFBOARD, 0);
+    for msg in [heartbeat(px4_custom_mode(px4::MAIN_POSCTL, 0)), heartbeat(offboard), home_position(&home_ned_m)] {
+        core.handle(0, Event::Autopilot(&msg));
+    }
 
     for tick in 0..n_ticks {
         let t_s = tick as f64 * dt_s;
+        let now_us = t_us(t_s);
         let vs = vehicle.state();
         let target = TargetBody::new(&trajectory.state_at(t_s), &size, ground_d);
         let cam = CameraPose::of(&vs, &mount);
+        let mut view = TickView::default();
+        for msg in telemetry(t_s, &vs) {
+            view.read(&core.handle(now_us, Event::Autopilot(&msg)));
+        }
+        if tick % ticks_per_heartbeat == 0 {
+            view.read(&core.handle(now_us, Event::Autopilot(&heartbeat(offboard))));
+        }
         let is_frame = tick % ticks_per_frame == 0;
         let detection = is_frame.then(|| detector.detect(t_s, &target, &cam));
         let bbox = detection.and_then(|d| d.bbox);
-        let report = estimator.step(t_s, &vs, bbox.as_ref());
-        let nis = match report.map(|r| r.fusion) {
-            Ok(Fusion::Fused { nis } | Fusion::BoxRejected { nis }) => Some((nis, 3)),
-            _ => None,
-        };
-        let est = estimator.estimate();
-        let (setpoint, psi_rad) = match &est {
-            Some(e) => {
-                let out = ibvs.command(e, &vs);
-                (envelope.limit(out.setpoint, &vs, home_ned_m, dt_s).setpoint, out.psi_rad)
-            }
-            None => (envelope.hold(&vs, home_ned_m, dt_s).setpoint, None),
-        };
+        if let Some(d) = &detection {
+            let frame = Frame {
+                t_capture_unix_s: now_us as f64 * 1e-6,
+                t_receipt_unix_s: now_us as f64 * 1e-6,
+                time_source: TimeSource::Capture,
+                boxes: d.bbox.iter().map(|b| Candidate { bbox: *b, score: 1.0, class: None, id: None }).collect(),
+            };
+            view.read(&core.handle(now_us, Event::Detections(&frame)));
+        }
+        view.read(&core.handle(now_us, Event::Tick));
+        resets_by_core += view.resets;
+        if let Some(SetpointOut::Velocity(sp)) = view.setpoint {
+            flown = sp;
+        }
+        let est = core.target().estimate_now();
+        let psi_rad = est.as_ref().and_then(|e| core.controller().command(e, &vs).psi_rad);
         let true_box = detection.and_then(|d| d.true_box);
         let truth = est.and_then(|e| true_state(&e, &target.centre_ned_m, &target.v_ned_mps, &cam.r_c_ned_m, flat_half_width_m).map(|x| (e, x)));
         samples.push(Sample {
@@ -205,13 +335,13 @@ pub fn run(scenario: &Scenario, variant: &Variant, progress: &mut dyn FnMut(f64)
             nees: truth.and_then(|(e, x)| nees_world(&e, &x)),
             nees9: truth.and_then(|(e, x)| nees_block::<9>(&e, &x, 0)),
             nees_feat: truth.and_then(|(e, x)| nees_block::<3>(&e, &x, 0)),
-            nis,
-            setpoint,
+            nis: view.nis,
+            setpoint: flown,
             psi_rad,
             d_des_m,
             q_vel: est.map(|e| e.q_diag[crate::estimator::idx::VEL]),
         });
-        step_vehicle(&mut vehicle, &setpoint, substeps, dt_phys_s);
+        step_vehicle(&mut vehicle, &flown, substeps, dt_phys_s);
         if tick % report_every == 0 {
             progress(tick as f64 / n_ticks as f64);
         }
@@ -220,8 +350,8 @@ pub fn run(scenario: &Scenario, variant: &Variant, progress: &mut dyn FnMut(f64)
 
     let occlusions = detector.occlusions().to_vec();
     let mut metrics = summarise(&samples, scenario.metrics.settle_s, &occlusions);
-    let c = estimator.counters();
-    metrics.estimator_resets = c.resets_gap + c.resets_coast + c.resets_numerical + c.reinit_rejected;
+    let c = core.target().estimator().counters();
+    metrics.estimator_resets = c.resets_gap + c.resets_coast + c.resets_numerical + c.reinit_rejected + resets_by_core;
     metrics.scenario = scenario.name.clone();
     metrics.seed = setup.seed;
     metrics.wall_s = wall.elapsed().as_secs_f64();
