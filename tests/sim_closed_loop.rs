@@ -86,8 +86,10 @@ fn runs_are_deterministic_per_seed() {
     assert_ne!(a.metrics.pos_err_pct_mean, c.metrics.pos_err_pct_mean);
 }
 
-/// Blackouts of 2–3 s: the loop coasts on the prediction and sees the target again after
-/// every one of them.
+/// Blackouts of 2–3 s, flown with `run`'s rules (the sim drives the flight core): the loop
+/// coasts on the prediction for `coast_s` (1 s), declares the target lost and holds (the
+/// filter is dropped: a reset per blackout), and sees the target again after every one of
+/// them, re-acquiring it within a second of its reappearance.
 #[test]
 fn every_blackout_is_followed_by_reacquisition() {
     let out = sim(&scenario("occlusions", 40.0), Variant::default());
@@ -95,7 +97,7 @@ fn every_blackout_is_followed_by_reacquisition() {
     assert!(m.occlusions >= 2, "{m:?}");
     assert_eq!(m.reacquired, m.occlusions, "{m:?}");
     assert!(m.max_reacquire_s < 1.0, "{m:?}");
-    assert!(m.in_fov_pct >= 99.0, "{m:?}");
+    assert!(m.estimator_resets >= m.occlusions as u64, "each blackout > coast_s is a lost episode: {m:?}");
 }
 
 /// Setpoints never stop: every tick has a finite setpoint, including those without a box.

@@ -480,10 +480,9 @@ impl FlightCore {
             let sup = self.sup.handle(now, supervisor::Event::EstimatorLost);
             self.perform(now, &sup, false, out);
         }
-        if step.fused {
-            let sup = self.sup.handle(now, supervisor::Event::Detection);
-            self.perform(now, &sup, true, out);
-        }
+        let event = if step.fused { supervisor::Event::Detection } else { supervisor::Event::FrameWithoutBox };
+        let sup = self.sup.handle(now, event);
+        self.perform(now, &sup, step.fused, out);
     }
 
     // ---- the supervisor's actions -------------------------------------------------------

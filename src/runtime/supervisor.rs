@@ -167,6 +167,9 @@ pub enum Event {
     Heartbeat { mode: VehicleMode, armed: bool },
     /// A box was accepted and fused by the estimator.
     Detection,
+    /// A frame reached the estimator but no box of it was fused (none seen, or rejected):
+    /// the estimate moved on, so while tracking the frame drives a setpoint as a box would.
+    FrameWithoutBox,
     /// The control tick.
     Tick,
     /// The estimator could not produce a usable estimate from the boxes (reset by the driver).
@@ -354,6 +357,7 @@ impl Supervisor {
         match event {
             Event::Heartbeat { mode, armed } => self.on_heartbeat(now_s, mode, armed, &mut out),
             Event::Detection => self.on_detection(now_s, &mut out),
+            Event::FrameWithoutBox => self.on_frame_without_box(now_s, &mut out),
             Event::Tick => self.on_tick(now_s, &mut out),
             Event::EstimatorLost => {
                 self.last_box_s = None;
@@ -465,8 +469,22 @@ impl Supervisor {
         self.set_phase(Phase::Tracking, out);
         self.lost_since_s = None;
         self.lost_progress = LostProgress::Pending;
-        // Act on the box now, unless a box already did within half a period (a detector
-        // faster than the control rate is thinned to at most twice the control rate).
+        self.frame_setpoint(now_s, out);
+    }
+
+    fn on_frame_without_box(&mut self, now_s: f64, out: &mut Actions) {
+        if !self.link_up(now_s, out) {
+            return;
+        }
+        self.update_target_phase(now_s, out);
+        if matches!(self.phase, Phase::Tracking | Phase::Coasting) {
+            self.frame_setpoint(now_s, out);
+        }
+    }
+
+    /// A setpoint driven by a frame, unless a frame already drove one within half a period
+    /// (a detector faster than the control rate is thinned to at most twice that rate).
+    fn frame_setpoint(&mut self, now_s: f64, out: &mut Actions) {
         let recent = self.last_box_setpoint_s.is_some_and(|t| now_s - t < 0.5 * self.control_period_s);
         if self.commanding() && !recent {
             self.last_box_setpoint_s = Some(now_s);
@@ -481,13 +499,12 @@ impl Supervisor {
         self.update_target_phase(now_s, out);
         self.progress_engagement(now_s, out);
         self.progress_lost_action(now_s, out);
-        // Boxes send at once (latency); the tick fills in: it sends when no setpoint went
-        // out for 0.75 of a period, so a dropped frame costs at most that much of the stream
-        // (a detector in phase with the tick is never doubled; one slightly ahead of it
-        // may be, for a stream of at most twice the control rate).
+        // While frames drive the stream (one within the last 1.25 periods) the tick only
+        // keeps house; it sends when they pause, and never right after another setpoint.
         let period = self.control_period_s;
-        let recent = self.last_setpoint_s.is_some_and(|t| now_s - t < 0.75 * period);
-        if recent {
+        let boxes_driving = self.last_box_setpoint_s.is_some_and(|t| now_s - t < 1.25 * period);
+        let recent = self.last_setpoint_s.is_some_and(|t| now_s - t < 0.5 * period);
+        if recent || boxes_driving {
             return;
         }
         if self.commanding() {
