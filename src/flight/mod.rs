@@ -174,7 +174,9 @@ impl Notice {
     }
 }
 
-/// What the driver must do, in order.
+/// What the driver must do, in order. (`RecordEstimate` carries the estimate by value, so
+/// the list needs no heap; the size difference between variants is the price.)
+#[allow(clippy::large_enum_variant)]
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Action {
     /// Send this setpoint. `box_triggered`: a box caused it (for the latency).

@@ -182,7 +182,6 @@ fn telemetry(t_s: f64, vs: &VehicleState) -> [MavMessage; 2] {
             rollspeed: w.x as f32,
             pitchspeed: w.y as f32,
             yawspeed: w.z as f32,
-            ..Default::default()
         }),
         MavMessage::LOCAL_POSITION_NED(LOCAL_POSITION_NED_DATA {
             time_boot_ms,
