@@ -48,6 +48,7 @@ fn quantile(v: &mut [f64], q: f64) -> f64 {
 #[tokio::main(flavor = "current_thread")]
 async fn main() {
     let window_s: f64 = std::env::var("BOXTRACK_BENCH_S").ok().and_then(|s| s.parse().ok()).unwrap_or(20.0);
+    let boxes: usize = std::env::var("BOXTRACK_BENCH_BOXES").ok().and_then(|s| s.parse().ok()).unwrap_or(1).max(1);
     let cfg = FakeConfig::px4();
     let fake = FakeAutopilot::start(FakeConfig { operator_engages: true, ..cfg }).await;
     let det_port = {
@@ -86,7 +87,7 @@ async fn main() {
         if sent.len().is_multiple_of(50) {
             rss_max = rss_max.max(proc_rss_kb(pid));
         }
-        let datagram = car_ahead_datagram();
+        let datagram = car_in_clutter_datagram(boxes);
         sent.push(Instant::now());
         socket.send_to(&datagram, to).await.unwrap();
     }
@@ -103,7 +104,7 @@ async fn main() {
     let cpu = (cpu1 - cpu0) as f64 / ticks_per_s / elapsed * 100.0;
     unsafe { kill(pid as i32, 15) };
     let _ = child.wait();
-    println!("boxtrack run, loopback, {:.0} s tracking at 50 boxes/s ({} boxes):", elapsed, lat_us.len());
+    println!("boxtrack run, loopback, {:.0} s tracking at 50 frames/s of {boxes} boxes ({} frames):", elapsed, lat_us.len());
     println!("  detection sent -> setpoint received: p50 {:.0} us, p99 {:.0} us, max {:.0} us", quantile(&mut lat_us, 0.5), quantile(&mut lat_us, 0.99), quantile(&mut lat_us, 1.0));
     println!("  setpoint rate {rate:.1} Hz; CPU {cpu:.2} % of one core; RSS max {:.1} MB", rss_max as f64 / 1024.0);
     println!(

@@ -559,6 +559,29 @@ pub fn car_ahead_datagram() -> Vec<u8> {
     car_datagram(0.0)
 }
 
+/// The car straight ahead among `n − 1` other boxes (the most expensive valid frame: every
+/// candidate is judged): the car first (detectors list by score), clutter spread over the image.
+pub fn car_in_clutter_datagram(n: usize) -> Vec<u8> {
+    let t = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap().as_secs_f64();
+    let [x0, y0, x1, y1] = car_box(0.0);
+    let car = format!(r#"{{"x0": {x0}, "y0": {y0}, "x1": {x1}, "y1": {y1}, "score": 0.9, "class": "car", "id": 1}}"#);
+    let clutter = (1..n)
+        .map(|i| {
+            let dx = ((i * 37) % 400) as f64 - 150.0;
+            let dy = ((i * 13) % 120) as f64 - 60.0;
+            format!(
+                r#"{{"x0": {:.1}, "y0": {:.1}, "x1": {:.1}, "y1": {:.1}, "score": 0.5, "class": "car"}}"#,
+                (x0 + dx).max(0.0),
+                y0 + dy,
+                (x1 + dx).min(640.0),
+                y1 + dy
+            )
+        })
+        .collect::<Vec<String>>();
+    let boxes: Vec<String> = std::iter::once(car).chain(clutter).collect();
+    format!(r#"{{"t": {t:.6}, "w": 640, "h": 480, "detections": [{}]}}"#, boxes.join(",")).into_bytes()
+}
+
 /// Sends `car_datagram(dx_px)` at `hz` to `to` until dropped.
 pub struct DetectionSender {
     task: tokio::task::JoinHandle<()>,
