@@ -2,9 +2,9 @@
 //! run recorded.
 //!
 //! Owns: the replay of the live loop's estimator feeding (autopilot telemetry → a
-//! `VehicleTracker` at each record's timestamp; each recorded detection with a selected box →
-//! `TargetEstimator::step` at its capture time with the pose interpolated there; a
-//! `TGT_RESET` record → `TargetEstimator::reset`) and the comparison with the recorded
+//! `VehicleTracker` at each record's timestamp; each recorded detection → the flight core's
+//! own `flight::TargetTrack` at its capture time with the pose interpolated there, with the
+//! offered box or none; a `TGT_RESET` record → `TargetTrack::reset`) and the comparison with the recorded
 //! `TGT_POS` / `TGT_VEL` / `TGT_FEAT`. Must never: do I/O (it takes an iterator of records),
 //! or implement any of the decoder, tracker or estimator a second time (it drives the real
 //! ones, and builds its comparison values with the real `tlog::records::Recorder`).
@@ -19,7 +19,9 @@
 use mavlink::dialects::ardupilotmega::{MavAutopilot, MavMessage};
 
 use crate::config::ConfigError;
+use crate::detection::{Candidate, Frame};
 use crate::estimator::TargetEstimator;
+use crate::flight::TargetTrack;
 use crate::link::connection::unix_us_to_s;
 use crate::link::flavour::Autopilot;
 use crate::link::messages::OUR_COMPONENT_ID;
@@ -175,7 +177,7 @@ fn adopts(cfg: &RunConfig, header: &mavlink::MavHeader, msg: &MavMessage) -> boo
 struct Replayer<'a> {
     cfg: &'a RunConfig,
     tracker: VehicleTracker,
-    estimator: TargetEstimator,
+    target: TargetTrack,
     decoder: RecordDecoder,
     encoder: Recorder,
     peer: Option<(u32, u8)>,
@@ -195,7 +197,7 @@ impl<'a> Replayer<'a> {
         Ok(Self {
             cfg,
             tracker: VehicleTracker::new(VehicleConfig::default()).with_autopilot_override(flavour),
-            estimator,
+            target: TargetTrack::new(estimator, cfg.runtime.max_boxes_per_frame),
             decoder: RecordDecoder::new(),
             encoder: Recorder::new(0),
             peer: None,
@@ -228,21 +230,34 @@ impl<'a> Replayer<'a> {
         self.recorded.push(msg);
         if is_reset(msg) {
             self.report.resets += 1;
-            self.estimator.reset();
+            self.target.reset();
             return;
         }
         let Some(det) = self.decoder.push(msg) else { return };
         self.report.detections += 1;
-        let Some(bbox) = det.bbox else { return };
-        self.report.selected += 1;
-        let t = det.t_capture_unix_s;
-        let Some(pose) = self.tracker.state_at(t) else {
-            self.report.no_pose += 1;
-            return;
+        // The frame as the estimator saw it: the offered box, or none from an empty frame. A
+        // frame with boxes but none offered never reached the estimator live (no pose, out of
+        // order): it is skipped here too.
+        let boxes = match det.bbox {
+            Some(bbox) => vec![Candidate { bbox, score: det.score.unwrap_or(1.0), class: None, id: det.id }],
+            None if det.n_boxes == 0 => Vec::new(),
+            None => return,
         };
-        // Errors leave the estimate as it was; the live loop records it all the same.
-        let _ = self.estimator.step(t, &pose, Some(&bbox));
-        if let Some(est) = self.estimator.estimate() {
+        self.report.selected += u64::from(!boxes.is_empty());
+        let t_capture = det.t_capture_unix_s;
+        let frame = Frame { t_capture_unix_s: t_capture, t_receipt_unix_s: t_capture, time_source: det.time_source, boxes };
+        // The live core clamps to its clock and refuses frames before the last step: the
+        // recorded capture time already is what it used.
+        let Ok(t) = self.target.step_time(t_capture, t_capture) else { return };
+        let pose = self.tracker.state_at(t);
+        if pose.is_none() {
+            self.report.no_pose += 1;
+        }
+        let Ok(outcome) = self.target.on_frame(t, pose.as_ref(), &frame) else { return };
+        if outcome.step.is_none() {
+            return;
+        }
+        if let Some(est) = self.target.estimate() {
             let t_us = (t * 1e6).round() as u64;
             for m in self.encoder.estimate(t_us, &est, None, FusionCode::Predicted) {
                 self.replayed.push(&m);
