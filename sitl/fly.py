@@ -41,6 +41,7 @@ from mavsdk.logging import log_subscribe
 MAV_CMD_DO_SET_MODE = 176
 PX4_MAIN_OFFBOARD = 6
 AP_COPTER_GUIDED = 4
+AP_COPTER_LOITER = 5
 MAV_RESULT_NAMES = {0: "ACCEPTED", 1: "TEMPORARILY_REJECTED", 2: "DENIED", 3: "UNSUPPORTED",
                     4: "FAILED", 5: "IN_PROGRESS", 6: "CANCELLED"}
 
@@ -182,6 +183,15 @@ async def fly(args, summary: dict) -> None:
             await watch.until(lambda: watch.alt >= 0.9 * args.altitude, args.altitude / 0.5 + 15,
                               f"{0.9 * args.altitude:.1f} m")
             summary["took_off"] = True
+            if args.autopilot == "ardupilot":
+                # ArduPilot takes off in GUIDED; the pilot then holds in LOITER, as PX4 holds
+                # in AUTO.LOITER after its takeoff. boxtrack never takes a vehicle that is
+                # already in GUIDED when it starts: the handover is the switch into GUIDED
+                # (boxtrack's request with engage = auto, the pilot's with manual).
+                r = await set_mode(direct, sysid, 1, AP_COPTER_LOITER)
+                if r != 0:
+                    raise FlightFailed(f"LOITER refused: {MAV_RESULT_NAMES.get(r, r)}")
+                await watch.until(lambda: watch.mode != "OFFBOARD", 5, "LOITER in the heartbeat")
             log(f"took off: {watch.alt:.2f} m")
 
             deadline = time.monotonic() + args.duration

@@ -71,6 +71,7 @@ class Tlog:
     estimates: List[Tuple[float, Tuple[float, float, float], Tuple[float, float, float]]] = field(default_factory=list)
     detections: List[float] = field(default_factory=list)  # DET_TIME capture times
     boxes: List[float] = field(default_factory=list)  # DET_TIME capture times with a selected box
+    empty_frames: List[float] = field(default_factory=list)  # DET_TIME capture times of frames with no box
     statustexts: List[Tuple[float, str]] = field(default_factory=list)  # sent by boxtrack
     velocity_setpoints: List[Tuple[float, Tuple[float, float, float, float]]] = field(default_factory=list)
     attitude_setpoints: List[Tuple[float, Tuple[float, float, float, float]]] = field(default_factory=list)
@@ -129,6 +130,8 @@ def read_tlog(path) -> Tlog:
                 out.detections.append(m.time_usec * 1e-6)
                 if m.z >= 0:
                     out.boxes.append(m.time_usec * 1e-6)
+                elif m.x == 0:
+                    out.empty_frames.append(m.time_usec * 1e-6)
         elif kind == "STATUSTEXT" and ours:
             out.statustexts.append((t, _text(m)))
         elif kind == "SET_POSITION_TARGET_LOCAL_NED" and ours:

@@ -67,7 +67,9 @@ def test_tlog_holds_every_stream_at_its_rate(long_flight):
     assert 48.0 <= r["detections"] <= 51.0, r  # one DET_TIME per camera frame (50 Hz)
     # One estimate record per box the runtime selected (and so stepped the filter with), and
     # most frames give one: the detector drops 5%, the selection's NIS gate some more.
-    assert len(t.estimates) == len(t.boxes), (len(t.estimates), len(t.boxes))
+    # One estimate per frame that reached the estimator: each frame with a selected box, and
+    # each frame that saw nothing (the filter steps on the camera position alone).
+    assert len(t.estimates) == len(t.boxes) + len(t.empty_frames), (len(t.estimates), len(t.boxes), len(t.empty_frames))
     assert len(t.boxes) >= 0.75 * len(t.detections), (len(t.boxes), len(t.detections))
     # The 50 Hz boxtrack asks for (the mock's defaults are 50 and 30 Hz).
     assert 45.0 <= r["local_position_ned"] <= 55.0, r

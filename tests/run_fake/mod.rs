@@ -272,6 +272,11 @@ impl FakeAutopilot {
         self.send_bytes(&bytes).await;
     }
 
+    /// `msg` as the autopilot would frame it (its header, signed if the fake signs).
+    pub fn frame_bytes(&self, msg: &MavMessage) -> Vec<u8> {
+        encode(&self.inner, self.header(), msg, self.inner.signing.is_some())
+    }
+
     pub fn header(&self) -> MavHeader {
         MavHeader { system_id: self.inner.cfg.system_id as u32, component_id: self.inner.cfg.component_id, sequence: 0 }
     }
