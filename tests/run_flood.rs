@@ -2,6 +2,11 @@
 //! process, with both of its sockets flooded by the most expensive valid input — 300-box
 //! detection frames as fast as a loopback sender can make them, and valid autopilot frames
 //! on the link — keeps its control tick and its heartbeat on time.
+//!
+//! It judges the optimised binary, the one that flies: a debug build is ~30× slower per
+//! datagram and, flooded at loopback rates, lets the kernel drop the autopilot's own
+//! heartbeats from its full socket buffer (link loss, correctly latched). So it is ignored in
+//! debug builds and `.ci/run` runs it with `cargo test --release --test run_flood`.
 
 mod run_fake;
 
@@ -20,6 +25,7 @@ const FLOOD: Duration = Duration::from_secs(4);
 const SKIP: Duration = Duration::from_millis(500);
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+#[cfg_attr(debug_assertions, ignore = "judges the release binary: cargo test --release --test run_flood")]
 async fn flooded_sockets_leave_the_tick_and_the_heartbeat_on_time() {
     let fake = FakeAutopilot::start(FakeConfig { operator_engages: true, ..FakeConfig::px4() }).await;
     let det = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
@@ -50,17 +56,25 @@ async fn flooded_sockets_leave_the_tick_and_the_heartbeat_on_time() {
         }
         sent
     });
-    // The link: valid frames from the autopilot (SYS_STATUS: parsed, checked, recorded).
+    // The link: valid frames of the autopilot (SYS_STATUS: parsed, checked, recorded), from
+    // a thread of its own to the runtime's link socket, so the fake autopilot's own tasks
+    // (which count what the runtime sends) are not the ones flooding.
     let frame = fake.frame_bytes(&MavMessage::SYS_STATUS(apm::SYS_STATUS_DATA::default()));
-    let t0 = Instant::now();
-    let mut link_sent = 0u64;
-    while t0.elapsed() < FLOOD && link_sent < 2_000_000 {
-        fake.send_bytes(&frame).await;
-        link_sent += 1;
-        if link_sent % 64 == 0 {
-            tokio::task::yield_now().await;
+    let runtime_link = fake.with(|s| s.peer).expect("the runtime is talking to the fake");
+    let link_stop = stop.clone();
+    let link = std::thread::spawn(move || {
+        let socket = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+        let mut sent = 0u64;
+        let until = Instant::now() + FLOOD;
+        while !link_stop.load(Ordering::Relaxed) && Instant::now() < until && sent < 5_000_000 {
+            let _ = socket.send_to(&frame, runtime_link);
+            sent += 1;
         }
-    }
+        sent
+    });
+    let t0 = Instant::now();
+    tokio::time::sleep(FLOOD).await; // the flood's length, not a synchronisation: the threads stop themselves
+    let link_sent = link.join().unwrap();
     stop.store(true, Ordering::Relaxed);
     let det_sent = detections.join().unwrap();
     let (from, to) = (t0 + SKIP, t0 + FLOOD - SKIP);

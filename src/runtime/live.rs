@@ -264,6 +264,22 @@ impl Detections {
     }
 }
 
+/// One input from either socket.
+enum Input {
+    Link(Result<Verdict, LinkError>),
+    Detection(std::io::Result<Option<DetFrame>>),
+}
+
+/// The next input from the link or the detection socket, chosen fairly (tokio's random
+/// order) when both are ready, so a flood on one cannot starve the other. Cancel-safe:
+/// both receives are.
+async fn next_input(rx: &mut LinkRx, detections: &mut Detections, clock: CoreClock) -> Input {
+    tokio::select! {
+        v = rx.recv_verdict() => Input::Link(v),
+        f = detections.recv(|| clock.receipt()) => Input::Detection(f),
+    }
+}
+
 /// The core's clock: monotonic (`Instant`), offset to read as UNIX time at start.
 #[derive(Debug, Clone, Copy)]
 struct CoreClock {
@@ -337,8 +353,9 @@ impl Live {
     }
 
     /// The loop. Tick-first: the control tick and the heartbeat are polled before the
-    /// sockets on every turn, and each socket branch handles one datagram (whose work the
-    /// core bounds), so no input rate can starve the setpoint stream.
+    /// sockets on every turn; the two sockets are served fairly (`next_input`), one datagram
+    /// a turn (whose work the core bounds), so no input rate can starve the setpoint stream
+    /// or one socket the other.
     async fn run(mut self, shutdown: impl Future<Output = ()> + Send) -> Result<Summary, RunError> {
         let period = Duration::from_secs_f64(1.0 / self.cfg.runtime.control_rate_hz);
         let mut tick = tokio::time::interval(period);
@@ -364,14 +381,12 @@ impl Live {
                     self.send_heartbeat().await?;
                     self.tlog_tick();
                 }
-                v = self.rx.recv_verdict() => match v {
-                    Ok(v) => self.on_verdict(v).await?,
-                    Err(e) => break Some(e),
-                },
-                f = self.detections.recv(|| clock.receipt()) => match f {
-                    Ok(Some(frame)) => self.on_detection_frame(frame).await?,
-                    Ok(None) => {}
-                    Err(e) => tracing::warn!("detection socket: {e}"),
+                input = next_input(&mut self.rx, &mut self.detections, clock) => match input {
+                    Input::Link(Ok(v)) => self.on_verdict(v).await?,
+                    Input::Link(Err(e)) => break Some(e),
+                    Input::Detection(Ok(Some(frame))) => self.on_detection_frame(frame).await?,
+                    Input::Detection(Ok(None)) => {}
+                    Input::Detection(Err(e)) => tracing::warn!("detection socket: {e}"),
                 },
             }
         };
