@@ -69,7 +69,9 @@ def test_tlog_holds_every_stream_at_its_rate(long_flight):
     # most frames give one: the detector drops 5%, the selection's NIS gate some more.
     # One estimate per frame that reached the estimator: each frame with a selected box, and
     # each frame that saw nothing (the filter steps on the camera position alone).
-    assert len(t.estimates) == len(t.boxes) + len(t.empty_frames), (len(t.estimates), len(t.boxes), len(t.empty_frames))
+    # (Empty frames before the first box find no filter to step.)
+    empty = [x for x in t.empty_frames if t.boxes and x > min(t.boxes)]
+    assert len(t.estimates) == len(t.boxes) + len(empty), (len(t.estimates), len(t.boxes), len(empty))
     assert len(t.boxes) >= 0.75 * len(t.detections), (len(t.boxes), len(t.detections))
     # The 50 Hz boxtrack asks for (the mock's defaults are 50 and 30 Hz).
     assert 45.0 <= r["local_position_ned"] <= 55.0, r
