@@ -126,12 +126,15 @@ def iou_one_to_many(box: np.ndarray, boxes: np.ndarray) -> np.ndarray:
     return np.where(union > 0, inter / np.where(union > 0, union, 1), 0.0)
 
 
-def nms(boxes: np.ndarray, scores: np.ndarray, iou_threshold: float) -> np.ndarray:
+def nms(boxes: np.ndarray, scores: np.ndarray, iou_threshold: float,
+        max_keep: int | None = None) -> np.ndarray:
     """Greedy NMS: indices of the boxes kept, highest score first. A box is suppressed by
-    a kept box of higher score whose IoU with it is above `iou_threshold`."""
+    a kept box of higher score whose IoU with it is above `iou_threshold`. Stops after
+    `max_keep` boxes (the rest could only come after them): one pass per kept box, so a
+    frame with thousands of candidates costs max_keep passes, not thousands."""
     order = np.argsort(-scores, kind="stable")
     keep = []
-    while order.size:
+    while order.size and (max_keep is None or len(keep) < max_keep):
         i = order[0]
         keep.append(i)
         rest = order[1:]
@@ -140,15 +143,15 @@ def nms(boxes: np.ndarray, scores: np.ndarray, iou_threshold: float) -> np.ndarr
 
 
 def nms_per_class(boxes: np.ndarray, scores: np.ndarray, classes: np.ndarray,
-                  iou_threshold: float) -> np.ndarray:
+                  iou_threshold: float, max_keep: int | None = None) -> np.ndarray:
     """Class-aware NMS (boxes only suppress boxes of their own class): indices kept,
-    highest score first."""
-    keep = [idx[nms(boxes[idx], scores[idx], iou_threshold)]
-            for idx in (np.flatnonzero(classes == c) for c in np.unique(classes))]
-    if not keep:
+    highest score first. Each class is shifted to its own region of the plane, so that
+    boxes of two classes never overlap, and one greedy pass does every class."""
+    if len(boxes) == 0:
         return np.zeros(0, dtype=np.int64)
-    keep = np.concatenate(keep)
-    return keep[np.argsort(-scores[keep], kind="stable")]
+    span = float(np.max(np.abs(boxes))) * 2 + 1.0
+    shifted = boxes + (classes.astype(np.float64) * span)[:, None]
+    return nms(shifted, scores, iou_threshold, max_keep)
 
 
 # --------------------------------------------------------------------------- model output
@@ -399,7 +402,7 @@ class Detector:
         # Boxes that lay wholly in the padding have no area left after clipping.
         ok = (boxes[:, 2] > boxes[:, 0]) & (boxes[:, 3] > boxes[:, 1])
         boxes, scores, classes = boxes[ok], scores[ok], classes[ok]
-        keep = nms_per_class(boxes, scores, classes, iou_threshold)[:max_det]
+        keep = nms_per_class(boxes, scores, classes, iou_threshold, max_det)
         dets = [{"x0": round(float(boxes[i, 0]), 2), "y0": round(float(boxes[i, 1]), 2),
                  "x1": round(float(boxes[i, 2]), 2), "y1": round(float(boxes[i, 3]), 2),
                  "score": round(float(scores[i]), 4), "class": self.names[int(classes[i])]}

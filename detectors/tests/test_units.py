@@ -192,3 +192,19 @@ def test_draw_marks_the_box():
     assert frame[20, 30, 1] == 255 and frame[50, 10, 1] == 255  # top and left edges
     assert frame[50, 35].sum() == 0  # inside untouched
 
+
+
+def test_nms_stops_at_max_keep_and_keeps_the_best():
+    rng = np.random.default_rng(3)
+    xy = rng.uniform(0, 1000, (500, 2))
+    boxes = np.hstack([xy, xy + rng.uniform(5, 60, (500, 2))])
+    scores = rng.uniform(0, 1, 500)
+    classes = rng.integers(0, 5, 500)
+    full = Y.nms_per_class(boxes, scores, classes, 0.45)
+    assert list(Y.nms_per_class(boxes, scores, classes, 0.45, max_keep=20)) == list(full[:20])
+    # The class shift is the per-class NMS done class by class.
+    by_class = np.concatenate([np.flatnonzero(classes == c)[Y.nms(boxes[classes == c],
+                                                                    scores[classes == c], 0.45)]
+                               for c in range(5)])
+    assert sorted(full) == sorted(by_class)
+    assert all(np.diff(scores[full]) <= 0)
