@@ -67,13 +67,15 @@ def raw_output(transposed=False):
     return np.ascontiguousarray(out.transpose(0, 2, 1)) if transposed else out
 
 
-def build_model(path, output, names_metadata=None, in_shape=(1, 3, IN_H, IN_W)):
+def build_model(path, output, names_metadata=None, in_shape=(1, 3, IN_H, IN_W), fp16=False):
     """An ONNX model: output = constant * (mean(image) > 0.4). The mean of a letterboxed
-    black 320x240 frame is 0.11 (its grey padding), of a bright one about 0.7."""
+    black 320x240 frame is 0.11 (its grey padding), of a bright one about 0.7. With fp16 the
+    input is FP16, as in an export with half=True."""
     const = numpy_helper.from_array(np.asarray(output, dtype=np.float32), "boxes")
-    nodes = [
+    nodes = [helper.make_node("Cast", ["images"], ["pixels"], to=TensorProto.FLOAT)] if fp16 else []
+    nodes += [
         helper.make_node("Constant", [], ["boxes"], value=const),
-        helper.make_node("ReduceMean", ["images"], ["mean"], keepdims=0),
+        helper.make_node("ReduceMean", ["pixels" if fp16 else "images"], ["mean"], keepdims=0),
         helper.make_node("Constant", [], ["threshold"],
                          value=numpy_helper.from_array(np.array(0.4, np.float32))),
         helper.make_node("Greater", ["mean", "threshold"], ["bright"]),
@@ -82,7 +84,8 @@ def build_model(path, output, names_metadata=None, in_shape=(1, 3, IN_H, IN_W)):
     ]
     graph = helper.make_graph(
         nodes, "tiny_yolo",
-        [helper.make_tensor_value_info("images", TensorProto.FLOAT, list(in_shape))],
+        [helper.make_tensor_value_info("images", TensorProto.FLOAT16 if fp16 else TensorProto.FLOAT,
+                                       list(in_shape))],
         [helper.make_tensor_value_info("output0", TensorProto.FLOAT, list(np.shape(output)))])
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)],
                               producer_name="boxtrack-tests")

@@ -3,6 +3,7 @@ sending to a UDP socket bound here on 127.0.0.1; and its errors."""
 
 import json
 import re
+import signal
 import socket
 import subprocess
 import sys
@@ -12,7 +13,7 @@ import numpy as np
 import pytest
 
 from conftest import (EXPECTED, FRAME_BRIGHT, NAMES, SCRIPT, VIDEO_H, VIDEO_W, build_model,
-                      raw_output)
+                      raw_output, write_video)
 
 TIMEOUT_S = 60
 
@@ -86,11 +87,54 @@ def test_video_to_udp_transposed_layout_metadata_names(tmp_path, video, receiver
     port = receiver.getsockname()[1]
     t_before = time.time()
     r = run_bridge("--model", str(model), "--source", str(video), "--classes", "0,2",
-                   "--score", "0.3", send=f"udp:127.0.0.1:{port}")
+                   "--score", "0.3", "--stats-every", "1e-9", send=f"udp:127.0.0.1:{port}")
     t_after = time.time()
     assert r.returncode == 0, r.stderr
     assert "classes from the model's metadata" in r.stderr
     check_stream(drain(receiver), t_before, t_after)
+    # A stats line after every frame at that interval (plus the summary at the end).
+    stats = [ln for ln in r.stderr.splitlines() if " fps, inference " in ln]
+    assert len(stats) == len(FRAME_BRIGHT) + 1, r.stderr
+
+
+def test_fp16_input(tmp_path, video, names_file, receiver):
+    """A model with an FP16 input (an export with half=True) is fed FP16."""
+    model = build_model(tmp_path / "half.onnx", raw_output(), fp16=True)
+    port = receiver.getsockname()[1]
+    r = run_bridge("--model", str(model), "--source", str(video), "--names", str(names_file),
+                   "--classes", "car,truck", "--score", "0.3", send=f"udp:127.0.0.1:{port}")
+    assert r.returncode == 0, r.stderr
+    check_stream(drain(receiver), 0, time.time())
+
+
+def test_sigterm_stops_cleanly_between_frames(tmp_path, names_file, receiver):
+    """SIGTERM (systemd's stop) once the first datagram has arrived: exit 0 with the
+    summary, every frame it processed sent whole and in order."""
+    n = 1500
+    video = write_video(tmp_path / "long.avi", bright=[True] * n)
+    model = build_model(tmp_path / "tiny.onnx", raw_output())
+    port = receiver.getsockname()[1]
+    proc = subprocess.Popen(
+        [sys.executable, str(SCRIPT), "--threads", "1", "--model", str(model), "--source",
+         str(video), "--names", str(names_file), "--classes", "car,truck", "--score", "0.3",
+         "--send", f"udp:127.0.0.1:{port}"],
+        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        receiver.settimeout(TIMEOUT_S)
+        first = json.loads(receiver.recv(65536))
+        proc.send_signal(signal.SIGTERM)
+        _, stderr = proc.communicate(timeout=TIMEOUT_S)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0, stderr
+    rest = drain(receiver)
+    assert 1 + len(rest) < n, "stopped before the end of the file"
+    assert f"done: {1 + len(rest)} frames" in stderr
+    times = [d["t"] for d in [first, *rest]]
+    assert all(b > a for a, b in zip(times, times[1:]))
+    assert all(len(d["detections"]) == len(EXPECTED) for d in [first, *rest])
 
 
 def test_without_filters_every_class_and_the_default_score(tmp_path, video, names_file, receiver):
