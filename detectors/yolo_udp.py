@@ -561,9 +561,10 @@ def run(args: argparse.Namespace) -> int:
                     log("the capture returned a frame it could not decode")
                     status = 1
                 break
-            if frame.ndim == 2:
+            if frame.ndim == 2 or frame.shape[2] != 3:  # grey, or BGRA from some pipelines
                 import cv2
-                frame = cv2.cvtColor(frame, cv2.COLOR_GRAY2BGR)
+                frame = cv2.cvtColor(frame, cv2.COLOR_GRAY2BGR if frame.ndim == 2
+                                     else cv2.COLOR_BGRA2BGR)
             dets, infer_s = det.detect(frame, args.score, args.iou, wanted, args.max_det)
             try:
                 sock.sendto(datagram(t, frame.shape[1], frame.shape[0], dets), sockaddr)
