@@ -234,13 +234,30 @@ impl Validate for RuntimeConfig {
 }
 
 /// `[tlog]`: the flight record.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct TlogConfig {
     /// File to write; none = no log. `{utc}` in the name is replaced by the start time
     /// (`20261213T101502Z`), so every run gets its own file. An existing file is never
     /// overwritten: `run` refuses to start, naming it. Default none.
     pub path: Option<PathBuf>,
+    /// Start a new file before the current one passes this many MB (10^6 bytes), named from
+    /// `path` at the new file's start time (`{utc}`; a name that exists gets `-2`, `-3`…).
+    /// In [0.1, 100000]. Default none (one file per run).
+    pub rotate_mb: Option<f64>,
+    /// Start a new file when the current one is this many seconds old. In [60, 604800].
+    /// Default none.
+    pub rotate_s: Option<f64>,
+    /// Frames the inbound filter rejects (other systems, unsigned, before the autopilot is
+    /// known) are recorded at most this many per second per (system, component); all are
+    /// counted. 0 = record none. In [0, 1000]. Default 10.
+    pub foreign_per_s: f64,
+}
+
+impl Default for TlogConfig {
+    fn default() -> Self {
+        Self { path: None, rotate_mb: None, rotate_s: None, foreign_per_s: 10.0 }
+    }
 }
 
 /// What `{utc}` in `[tlog] path` becomes.
@@ -248,15 +265,33 @@ pub const TLOG_TIME_PLACEHOLDER: &str = "{utc}";
 
 impl Validate for TlogConfig {
     fn validate(&self, key: &str) -> Result<(), ConfigError> {
-        let Some(p) = &self.path else { return Ok(()) };
-        if p.as_os_str().is_empty() {
+        if self.path.as_ref().is_some_and(|p| p.as_os_str().is_empty()) {
             return Err(ConfigError::new(ConfigError::key(key, "path"), "must not be empty"));
         }
+        if let Some(mb) = self.rotate_mb {
+            ConfigError::in_range(key, "rotate_mb", mb, 0.1, 100_000.0)?;
+        }
+        if let Some(s) = self.rotate_s {
+            ConfigError::in_range(key, "rotate_s", s, 60.0, 604_800.0)?;
+        }
+        ConfigError::in_range(key, "foreign_per_s", self.foreign_per_s, 0.0, 1000.0)?;
         Ok(())
     }
 }
 
 impl TlogConfig {
+    /// The writer's options: rotation (named like the first file), the foreign-frame rate.
+    pub fn writer_options(&self) -> crate::tlog::TlogOptions {
+        let template = self.clone();
+        crate::tlog::TlogOptions {
+            rotate_bytes: self.rotate_mb.map(|mb| (mb * 1e6) as u64),
+            rotate_us: self.rotate_s.map(|s| (s * 1e6) as u64),
+            namer: Some(std::sync::Arc::new(move |t_s| template.resolve(t_s).unwrap_or_default())),
+            foreign_per_s: self.foreign_per_s,
+            ..Default::default()
+        }
+    }
+
     /// The file to create for a run started at `start_unix_s` (`{utc}` filled in).
     pub fn resolve(&self, start_unix_s: f64) -> Option<PathBuf> {
         let p = self.path.as_ref()?;
@@ -367,10 +402,23 @@ mod tests {
         assert_eq!(utc_stamp(951_782_400.0), "20000229T000000Z");
         assert_eq!(utc_stamp(1_765_584_000.9), "20251213T000000Z");
         assert_eq!(utc_stamp(4_107_542_399.0), "21000228T235959Z");
-        let t = TlogConfig { path: Some("logs/flight-{utc}.tlog".into()) };
+        let t = TlogConfig { path: Some("logs/flight-{utc}.tlog".into()), ..Default::default() };
         assert_eq!(t.resolve(0.0), Some(PathBuf::from("logs/flight-19700101T000000Z.tlog")));
-        let fixed = TlogConfig { path: Some("a.tlog".into()) };
+        let fixed = TlogConfig { path: Some("a.tlog".into()), ..Default::default() };
         assert_eq!(fixed.resolve(0.0), Some(PathBuf::from("a.tlog")));
         assert_eq!(TlogConfig::default().resolve(0.0), None);
+    }
+
+    #[test]
+    fn tlog_rotation_and_foreign_rate_are_checked() {
+        let c = RunConfig::from_toml("[tlog]\npath = \"f-{utc}.tlog\"\nrotate_mb = 50\nrotate_s = 3600\nforeign_per_s = 2\n", "t").unwrap();
+        let o = c.tlog.writer_options();
+        assert_eq!((o.rotate_bytes, o.rotate_us, o.foreign_per_s), (Some(50_000_000), Some(3_600_000_000), 2.0));
+        assert_eq!((o.namer.unwrap())(0.0), PathBuf::from("f-19700101T000000Z.tlog"));
+        assert_eq!(RunConfig::default().tlog.foreign_per_s, 10.0);
+        for (bad, key) in [("rotate_mb = 0", "tlog.rotate_mb"), ("rotate_s = 5", "tlog.rotate_s"), ("foreign_per_s = -1", "tlog.foreign_per_s")] {
+            let e = RunConfig::from_toml(&format!("[tlog]\n{bad}\n"), "t").unwrap_err();
+            assert_eq!(e.key, key, "{bad}");
+        }
     }
 }

@@ -173,6 +173,10 @@ pub struct Summary {
     pub records: u64,
     /// Tlog writes that failed (the first is logged; control goes on).
     pub tlog_errors: u64,
+    /// Records the tlog could not keep: the disk stalled (queue full) or refused them.
+    pub tlog_lost: u64,
+    /// Rejected frames not recorded (over `[tlog] foreign_per_s` for their source).
+    pub tlog_foreign_skipped: u64,
     /// The file written, if any.
     pub tlog_path: Option<PathBuf>,
     /// Detection received → setpoint sent, for the setpoints a box triggered.
@@ -322,7 +326,7 @@ impl Live {
         };
         let clock = CoreClock::start();
         let tlog_path = cfg.tlog.resolve(clock.start_unix_us as f64 * 1e-6);
-        let tlog = tlog_path.as_ref().map(create_tlog).transpose()?;
+        let tlog = tlog_path.as_ref().map(|p| create_tlog(p, &cfg.tlog)).transpose()?;
         Ok(Live {
             clock,
             rx,
@@ -362,7 +366,7 @@ impl Live {
                 _ = tick.tick() => self.feed(Event::Tick, None).await?,
                 _ = heartbeat.tick() => {
                     self.send_heartbeat().await?;
-                    self.tlog_tick();
+                    self.tlog_tick().await?;
                 }
                 v = self.rx.recv_verdict() => match v {
                     Ok(v) => self.on_verdict(v).await?,
@@ -388,8 +392,15 @@ impl Live {
     }
 
     fn finish(&mut self) -> Result<Summary, RunError> {
-        if let Some(w) = self.tlog.take() {
-            self.summary.records = w.finish()?.records;
+        if let Some(mut w) = self.tlog.take() {
+            if let Some(n) = w.poll_health() {
+                tracing::warn!("{n}");
+            }
+            let t = w.finish()?;
+            self.summary.records = t.written;
+            self.summary.tlog_lost = t.dropped + t.lost;
+            self.summary.tlog_errors += t.write_errors;
+            self.summary.tlog_foreign_skipped = t.foreign_skipped;
         }
         let rx = self.rx.counters();
         let c = self.core.counters();
@@ -431,7 +442,10 @@ impl Live {
 
     async fn on_verdict(&mut self, v: Verdict) -> Result<(), RunError> {
         let now_us = self.clock.now_us();
-        self.record_frame(now_us, v.frame.bytes());
+        match &v.outcome {
+            Ok(_) => self.record_frame(now_us, v.frame.bytes()),
+            Err(_) => self.record_foreign(now_us, v.frame.bytes()),
+        }
         // Rejections are counted by the inbound filter (read in `finish`).
         let Ok(a) = v.outcome else { return Ok(()) };
         match &a.msg {
@@ -647,10 +661,23 @@ impl Live {
         self.tlog_result(r);
     }
 
-    fn tlog_tick(&mut self) {
+    /// A rejected frame: recorded at `[tlog] foreign_per_s` per source.
+    fn record_foreign(&mut self, t_us: u64, bytes: &[u8]) {
         let Some(w) = &mut self.tlog else { return };
-        let r = w.tick();
+        let r = w.write_foreign(t_us, bytes).map(|_| ());
         self.tlog_result(r);
+    }
+
+    /// The 1 Hz flush, and a STATUSTEXT when logging degrades, stops or resumes.
+    async fn tlog_tick(&mut self) -> Result<(), RunError> {
+        let Some(w) = &mut self.tlog else { return Ok(()) };
+        let r = w.tick();
+        let notice = w.poll_health();
+        self.tlog_result(r);
+        match notice {
+            Some(n) => self.say(&n.to_string(), n.is_warning()).await,
+            None => Ok(()),
+        }
     }
 
     fn tlog_result(&mut self, r: Result<(), TlogError>) {
@@ -664,8 +691,8 @@ impl Live {
 }
 
 /// Creates the tlog, refusing an existing file with an error that says so.
-fn create_tlog(path: &PathBuf) -> Result<TlogWriter, RunError> {
-    TlogWriter::create(path).map_err(|e| match e {
+fn create_tlog(path: &PathBuf, cfg: &crate::runtime::config::TlogConfig) -> Result<TlogWriter, RunError> {
+    TlogWriter::create_with(path, cfg.writer_options()).map_err(|e| match e {
         TlogError::Io { path, source } if source.kind() == std::io::ErrorKind::AlreadyExists => RunError::TlogExists(path),
         e => RunError::Tlog(e),
     })
@@ -680,7 +707,7 @@ impl std::fmt::Debug for SummaryLine<'_> {
         write!(
             f,
             "in={} out={} setpoints={} proof_of_life={} dry={} modes={} hb={} rejected(sign={} foreign={} undecodable={}) \
-             det(datagrams={} dropped={} fused={} rejected={}) tlog(records={} errors={}) latency(n={} p50={:?}us p99={:?}us max={:?}us)",
+             det(datagrams={} dropped={} fused={} rejected={}) tlog(records={} errors={} lost={} foreign_skipped={}) latency(n={} p50={:?}us p99={:?}us max={:?}us)",
             s.frames_in,
             s.frames_out,
             s.setpoints_sent,
@@ -697,6 +724,8 @@ impl std::fmt::Debug for SummaryLine<'_> {
             s.boxes_rejected,
             s.records,
             s.tlog_errors,
+            s.tlog_lost,
+            s.tlog_foreign_skipped,
             s.latency.count(),
             s.latency.quantile_us(0.5),
             s.latency.quantile_us(0.99),
