@@ -85,3 +85,63 @@ async fn a_full_channel_drops_and_counts() {
     assert_eq!((a.boxes[0].bbox.x0, b.boxes[0].bbox.x0), (10.0, 11.0), "the oldest two were kept, in order");
     handle.task.abort();
 }
+
+/// A second sender on loopback at 5 000 datagrams/s (5 000 in all) while the real detector
+/// sends 100 frames at 100 Hz: every real frame that arrives is accepted, whether the noise
+/// is refused by `allow_from` or judged on its own clock.
+async fn noisy_neighbour(allow_real: bool) {
+    let real = UdpSocket::bind("127.0.0.1:0").await.unwrap();
+    let noisy = UdpSocket::bind("127.0.0.1:0").await.unwrap();
+    let real_addr = real.local_addr().unwrap();
+    let allow_from = if allow_real { vec![real_addr.to_string()] } else { Vec::new() };
+    let mut source = UdpSource::bind(DetectionConfig { allow_from, ..cfg() }, &Intrinsics::default()).await.unwrap();
+    let addr = source.local_addr().unwrap();
+    const NOISE: u64 = 5_000;
+    const REAL: u64 = 100;
+    let noise = tokio::spawn(async move {
+        // 5 per millisecond tick: 5 k/s, bounded in count (and so in time, about 1 s)
+        let mut tick = tokio::time::interval(Duration::from_millis(1));
+        for _ in 0..NOISE / 5 {
+            tick.tick().await;
+            for _ in 0..5 {
+                noisy.send_to(br#"{"detections": []}"#, addr).await.unwrap();
+            }
+        }
+    });
+    let detector = tokio::spawn(async move {
+        let mut tick = tokio::time::interval(Duration::from_millis(10));
+        for k in 0..REAL {
+            tick.tick().await;
+            real.send_to(datagram(unix_now_s(), 10.0 + k as f64).as_bytes(), addr).await.unwrap();
+        }
+    });
+    let real_count = |s: &UdpSource| s.senders().into_iter().find(|c| c.from == Some(real_addr));
+    timeout(Duration::from_secs(20), async {
+        while real_count(&source).is_none_or(|c| c.frames_ok + c.frames_dropped < REAL) {
+            source.recv_one().await.unwrap();
+        }
+    })
+    .await
+    .expect("the real detector's frames did not all arrive");
+    let c = real_count(&source).unwrap();
+    assert_eq!((c.frames_ok, c.frames_dropped), (REAL, 0), "every real frame accepted");
+    detector.await.unwrap();
+    noise.await.unwrap();
+    let counters = source.counters();
+    if allow_real {
+        assert!(counters.frames_dropped(DropReason::NotAllowed) > 0, "the noise was refused: {counters:?}");
+        assert_eq!(counters.frames_ok, REAL);
+    } else {
+        assert_eq!(counters.frames_dropped(DropReason::OutOfOrder), 0, "{counters:?}");
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_noisy_second_sender_refused_by_allow_from_leaves_every_real_frame() {
+    noisy_neighbour(true).await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_noisy_second_sender_without_t_never_moves_the_real_detectors_clock() {
+    noisy_neighbour(false).await;
+}

@@ -44,6 +44,7 @@ impl Validator {
     /// time-order problems (a status in the same microsecond as the previous frame).
     pub fn tracking_status(&mut self, s: &CAMERA_TRACKING_IMAGE_STATUS_DATA, now_unix_s: f64) -> Result<Frame, DropReason> {
         let t = (now_unix_s * 1e6).round() / 1e6;
+        self.select_sender(None, now_unix_s);
         if let Err(r) = self.check_time(t, now_unix_s) {
             self.counters_mut().frames_dropped[r.index()] += 1;
             return Err(r);

@@ -4,6 +4,8 @@
 //! counters per reason. Must never: read a clock (`now` is an argument), panic on input, or
 //! let a non-finite number through.
 
+use std::net::SocketAddr;
+
 use serde_json::{Map, Value};
 
 use super::warn::WarnLimiter;
@@ -11,15 +13,49 @@ use super::{CaptureClock, Candidate, DetectionConfig, DetectionCounters, DropRea
 use crate::clock::ClockMap;
 use crate::camera::{BoxPx, Intrinsics};
 
-/// Stateful validator: it remembers the last capture time (duplicates, order) and counts.
+/// Senders whose order and clock are tracked one by one; a further sender replaces the one
+/// heard from longest ago (`allow_from` bounds the table in a real setup).
+pub const MAX_SENDERS: usize = 16;
+
+/// What one sender has sent (`Validator::senders`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct SenderCount {
+    /// `None`: datagrams handed in without an address (the camera source, tools).
+    pub from: Option<SocketAddr>,
+    pub frames_ok: u64,
+    pub frames_dropped: u64,
+}
+
+/// One sender's state: its own last capture time and clock, so a sender never moves
+/// another's (a datagram without `t` from one process cannot make the real detector's
+/// frames look out of order).
+#[derive(Debug, Clone)]
+struct Sender {
+    count: SenderCount,
+    last_t_s: Option<f64>,
+    /// The detector clock's mapping, for `CaptureClock::Estimated`.
+    clock: ClockMap,
+    last_seen_s: f64,
+}
+
+impl Sender {
+    fn new(from: Option<SocketAddr>, now_s: f64) -> Self {
+        Self { count: SenderCount { from, frames_ok: 0, frames_dropped: 0 }, last_t_s: None, clock: ClockMap::default(), last_seen_s: now_s }
+    }
+}
+
+/// Stateful validator: it remembers each sender's last capture time (duplicates, order) and
+/// counts.
 #[derive(Debug, Clone)]
 pub struct Validator {
     cfg: DetectionConfig,
     width_px: f64,
     height_px: f64,
-    last_t_s: Option<f64>,
-    /// The detector clock's mapping, for `CaptureClock::Estimated`.
-    clock: ClockMap,
+    /// `allow_from`, parsed (empty: any sender).
+    allow: Vec<SocketAddr>,
+    senders: Vec<Sender>,
+    /// The sender of the datagram being judged (an index into `senders`).
+    current: usize,
     counters: DetectionCounters,
     warn: WarnLimiter,
 }
@@ -136,15 +172,48 @@ fn parse_object(bytes: &[u8]) -> Result<Map<String, Value>, DropReason> {
 impl Validator {
     pub fn new(cfg: DetectionConfig, intrinsics: &Intrinsics) -> Self {
         let warn = WarnLimiter::new(cfg.warn_interval_s);
+        // `validate` has checked the addresses; one that does not parse allows nothing.
+        let allow = cfg.allow_from.iter().filter_map(|a| a.parse().ok()).collect();
         Self {
-            cfg,
             width_px: intrinsics.width_px as f64,
             height_px: intrinsics.height_px as f64,
-            last_t_s: None,
-            clock: ClockMap::default(),
+            allow,
+            senders: vec![Sender::new(None, f64::NEG_INFINITY)],
+            current: 0,
             counters: DetectionCounters::default(),
             warn,
+            cfg,
         }
+    }
+
+    /// Per sender: frames accepted and dropped (at most `MAX_SENDERS`; senders refused by
+    /// `allow_from` are counted in `frames_dropped(NotAllowed)`, not here).
+    pub fn senders(&self) -> Vec<SenderCount> {
+        self.senders.iter().map(|s| s.count).filter(|c| c.from.is_some() || c.frames_ok + c.frames_dropped > 0).collect()
+    }
+
+    /// Makes `from` the sender being judged (a new entry, or the one heard from longest ago
+    /// replaced, when the table is full).
+    pub(crate) fn select_sender(&mut self, from: Option<SocketAddr>, now_s: f64) {
+        let i = match self.senders.iter().position(|s| s.count.from == from) {
+            Some(i) => i,
+            None if self.senders.len() < MAX_SENDERS => {
+                self.senders.push(Sender::new(from, now_s));
+                self.senders.len() - 1
+            }
+            None => {
+                let (i, _) = self
+                    .senders
+                    .iter()
+                    .enumerate()
+                    .min_by(|a, b| a.1.last_seen_s.total_cmp(&b.1.last_seen_s))
+                    .expect("the table is not empty");
+                self.senders[i] = Sender::new(from, now_s);
+                i
+            }
+        };
+        self.senders[i].last_seen_s = now_s;
+        self.current = i;
     }
 
     pub fn config(&self) -> &DetectionConfig {
@@ -166,6 +235,9 @@ impl Validator {
 
     fn drop_frame(&mut self, reason: DropReason, detail: &str, now_s: f64) -> DropReason {
         self.counters.frames_dropped[reason.index()] += 1;
+        if reason != DropReason::NotAllowed {
+            self.senders[self.current].count.frames_dropped += 1;
+        }
         self.warn.warn("detection frame", reason, detail, now_s);
         reason
     }
@@ -186,7 +258,7 @@ impl Validator {
     fn map_capture(&mut self, t_detector_s: f64, rx: Receipt) -> Option<f64> {
         match self.cfg.capture_clock {
             CaptureClock::Companion => Some(t_detector_s - rx.wall_minus_runtime_s),
-            CaptureClock::Estimated => self.clock.observe(rx.t_s, t_detector_s).map(|m| m.t_local_s),
+            CaptureClock::Estimated => self.senders[self.current].clock.observe(rx.t_s, t_detector_s).map(|m| m.t_local_s),
         }
     }
 
@@ -194,7 +266,18 @@ impl Validator {
     /// companion's wall clock read then): the capture time is mapped onto the runtime's
     /// clock before it is judged.
     pub fn datagram_at(&mut self, bytes: &[u8], rx: Receipt) -> Result<Frame, DropReason> {
+        self.datagram_from(bytes, rx, None)
+    }
+
+    /// As `datagram_at`, from the sender `from` (address and port): order, duplicates and
+    /// the capture clock are judged per sender, and with `allow_from` configured a sender not
+    /// in it is dropped (`NotAllowed`) before anything else is looked at.
+    pub fn datagram_from(&mut self, bytes: &[u8], rx: Receipt, from: Option<SocketAddr>) -> Result<Frame, DropReason> {
         let now_unix_s = rx.t_s;
+        if let Some(a) = from.filter(|a| !self.allow.is_empty() && !self.allow.contains(a)) {
+            return Err(self.drop_frame(DropReason::NotAllowed, &format!("sender {a} is not in allow_from"), now_unix_s));
+        }
+        self.select_sender(from, now_unix_s);
         let obj = match parse_object(bytes) {
             Ok(o) => o,
             Err(r) => return Err(self.drop_frame(r, "not a JSON object", now_unix_s)),
@@ -230,7 +313,8 @@ impl Validator {
 
     /// Counts and stamps a frame that passed every check (also used by the camera source).
     pub(crate) fn accept(&mut self, t_capture: f64, now_s: f64, source: TimeSource, boxes: Vec<Candidate>) -> Frame {
-        self.last_t_s = Some(t_capture);
+        self.senders[self.current].last_t_s = Some(t_capture);
+        self.senders[self.current].count.frames_ok += 1;
         self.counters.frames_ok += 1;
         self.counters.boxes_ok += boxes.len() as u64;
         if source == TimeSource::Receipt {
@@ -262,7 +346,7 @@ impl Validator {
         if t_capture - now_s > self.cfg.max_future_s {
             return Err(DropReason::Future);
         }
-        match self.last_t_s {
+        match self.senders[self.current].last_t_s {
             Some(last) if t_capture == last => Err(DropReason::Duplicate),
             Some(last) if t_capture < last => Err(DropReason::OutOfOrder),
             _ => Ok(()),
@@ -448,5 +532,66 @@ mod tests {
         let us = (f.t_capture_unix_s * 1e6).round();
         assert_eq!(us / 1e6, f.t_capture_unix_s);
         assert!((f.t_capture_unix_s - (NOW - 0.0123456789)).abs() <= 1e-6);
+    }
+
+    fn at(port: u16) -> Option<SocketAddr> {
+        Some(SocketAddr::from(([127, 0, 0, 1], port)))
+    }
+
+    #[test]
+    fn a_sender_without_t_never_moves_another_senders_clock() {
+        // GIVEN the real detector (port 5000) stamping capture times 80 ms old, and a
+        // second process (port 6000) sending frames without `t` between each of them
+        let mut v = validator();
+        for k in 0..50 {
+            let now = NOW + 0.02 * k as f64;
+            let noise = v.datagram_from(br#"{"detections": []}"#, Receipt::same_clock(now), at(6000));
+            assert!(noise.is_ok(), "another sender's own frames are judged on their own");
+            // THEN every real frame is accepted: its predecessor is its own last frame
+            let real = v.datagram_from(&dgram(now - 0.08, GOOD), Receipt::same_clock(now + 0.001), at(5000));
+            assert!(real.is_ok(), "frame {k}: {real:?}");
+        }
+        let s = v.senders();
+        let real = s.iter().find(|c| c.from == at(5000)).unwrap();
+        assert_eq!((real.frames_ok, real.frames_dropped), (50, 0));
+        // AND order is still judged within one sender
+        assert_eq!(v.datagram_from(&dgram(NOW - 0.5, GOOD), Receipt::same_clock(NOW + 1.0), at(5000)), Err(DropReason::Stale));
+        assert_eq!(v.datagram_from(&dgram(NOW + 0.85, GOOD), Receipt::same_clock(NOW + 1.0), at(5000)), Err(DropReason::OutOfOrder));
+    }
+
+    #[test]
+    fn allow_from_follows_the_configured_detector_and_counts_the_rest() {
+        let cfg = DetectionConfig { allow_from: vec!["127.0.0.1:5000".into()], ..Default::default() };
+        let mut v = Validator::new(cfg, &Intrinsics::default());
+        assert!(v.datagram_from(&dgram(NOW, GOOD), Receipt::same_clock(NOW), at(5000)).is_ok());
+        for port in [5001, 6000, 6000] {
+            let r = v.datagram_from(&dgram(NOW + 0.01, GOOD), Receipt::same_clock(NOW + 0.01), at(port));
+            assert_eq!(r, Err(DropReason::NotAllowed));
+        }
+        assert_eq!(v.counters().frames_dropped(DropReason::NotAllowed), 3);
+        assert_eq!(v.counters().frames_ok, 1);
+        assert_eq!(v.senders().len(), 1, "refused senders take no slot");
+        // Datagrams handed in without an address (camera source, tools) are not refused
+        assert!(v.datagram(&dgram(NOW + 0.02, GOOD), NOW + 0.02).is_ok());
+    }
+
+    #[test]
+    fn the_sender_table_is_bounded() {
+        let mut v = validator();
+        for port in 0..1000u16 {
+            let now = NOW + port as f64 * 1e-3;
+            assert!(v.datagram_from(br#"{"detections": []}"#, Receipt::same_clock(now), at(10_000 + port)).is_ok());
+        }
+        assert!(v.senders.len() <= MAX_SENDERS);
+        assert_eq!(v.counters().frames_ok, 1000);
+    }
+
+    #[test]
+    fn allow_from_is_validated() {
+        use crate::config::Validate;
+        let bad = DetectionConfig { allow_from: vec!["localhost".into()], ..Default::default() };
+        assert_eq!(bad.validate("detection").unwrap_err().key, "detection.allow_from");
+        let good = DetectionConfig { allow_from: vec!["127.0.0.1:5000".into(), "[::1]:5000".into()], ..Default::default() };
+        assert!(good.validate("detection").is_ok());
     }
 }

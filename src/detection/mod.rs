@@ -33,7 +33,9 @@
 //! - `DetectionConfig` (the `[detection]` section; serde, `Validate`), `DetectionSource`,
 //!   `DropReason`, `DetectionCounters`
 //! - `Validator::new(cfg, intrinsics)`, `Validator::datagram(bytes, now_unix_s) ->
-//!   Result<Frame, DropReason>`, `Validator::counters()`
+//!   Result<Frame, DropReason>`, `datagram_at(bytes, Receipt)`, `datagram_from(bytes,
+//!   Receipt, Option<SocketAddr>)` (order, duplicates and capture clock per sender;
+//!   `allow_from` enforced), `Validator::counters()`, `senders() -> Vec<SenderCount>`
 //! - `camera::frame_from_tracking_status(&CAMERA_TRACKING_IMAGE_STATUS_DATA, now, &Intrinsics)`
 //! - `select::Selector::new(max_nis)`: locked id, nearest inside the gate (the runtime
 //!   passes the estimator's own `nis_gate_box`: one gate)
@@ -51,7 +53,7 @@ pub mod select;
 pub mod udp;
 mod warn;
 
-pub use json::{Receipt, Validator};
+pub use json::{Receipt, SenderCount, Validator};
 
 /// Where a frame's time comes from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -108,12 +110,14 @@ pub enum DropReason {
     Future,
     /// Same capture time as the previous frame.
     Duplicate,
-    /// Capture time before the previous frame's.
+    /// Capture time before the previous frame's (of the same sender).
     OutOfOrder,
+    /// From a sender not in `allow_from`.
+    NotAllowed,
 }
 
 impl DropReason {
-    pub const ALL: [DropReason; 10] = [
+    pub const ALL: [DropReason; 11] = [
         DropReason::Malformed,
         DropReason::WrongType,
         DropReason::NonFinite,
@@ -124,6 +128,7 @@ impl DropReason {
         DropReason::Future,
         DropReason::Duplicate,
         DropReason::OutOfOrder,
+        DropReason::NotAllowed,
     ];
     pub const COUNT: usize = Self::ALL.len();
 
@@ -143,6 +148,7 @@ impl DropReason {
             DropReason::Future => "future",
             DropReason::Duplicate => "duplicate",
             DropReason::OutOfOrder => "out_of_order",
+            DropReason::NotAllowed => "not_allowed",
         }
     }
 }
@@ -219,6 +225,11 @@ pub struct DetectionConfig {
     pub channel_capacity: usize,
     /// The clock of the datagrams' `t`: `companion` (default) or `estimated`.
     pub capture_clock: CaptureClock,
+    /// The detectors to follow, as `IP:PORT` of their sending socket (e.g.
+    /// `["127.0.0.1:5000"]`); datagrams from any other sender are dropped and counted
+    /// (`not_allowed`). Empty = any sender. Order, duplicates and the capture clock are
+    /// judged per sender either way. Default empty.
+    pub allow_from: Vec<String>,
 }
 
 /// Which clock a detector's `t` is on, and so how it is mapped onto the runtime's monotonic
@@ -250,6 +261,7 @@ impl Default for DetectionConfig {
             warn_interval_s: 5.0,
             channel_capacity: 16,
             capture_clock: CaptureClock::Companion,
+            allow_from: Vec::new(),
         }
     }
 }
@@ -273,6 +285,15 @@ impl Validate for DetectionConfig {
         ConfigError::in_range(key, "warn_interval_s", self.warn_interval_s, 0.0, 3600.0)?;
         if self.channel_capacity == 0 {
             return Err(ConfigError::new(ConfigError::key(key, "channel_capacity"), "must be at least 1"));
+        }
+        if let Some(a) = self.allow_from.iter().find(|a| a.parse::<std::net::SocketAddr>().is_err()) {
+            return Err(ConfigError::new(
+                ConfigError::key(key, "allow_from"),
+                format!("expected IP:PORT such as 127.0.0.1:5000, got {a:?}"),
+            ));
+        }
+        if self.allow_from.len() > json::MAX_SENDERS {
+            return Err(ConfigError::new(ConfigError::key(key, "allow_from"), format!("at most {} senders", json::MAX_SENDERS)));
         }
         if let Some(c) = self.classes.iter().find(|c| c.trim().is_empty()) {
             return Err(ConfigError::new(ConfigError::key(key, "classes"), format!("empty class name {c:?}")));

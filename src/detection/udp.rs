@@ -66,6 +66,11 @@ impl UdpSource {
         self.validator.counters()
     }
 
+    /// Per sender (address and port): frames accepted and dropped.
+    pub fn senders(&self) -> Vec<super::SenderCount> {
+        self.validator.senders()
+    }
+
     /// One datagram: `Some(frame)` if it validates, `None` if it was dropped (counted).
     pub async fn recv_one(&mut self) -> std::io::Result<Option<Frame>> {
         self.recv_one_with(|| Receipt::same_clock(unix_now_s())).await
@@ -74,15 +79,15 @@ impl UdpSource {
     /// As `recv_one`, with the receipt from `now()` (the runtime's clock and the wall
     /// clock's offset from it), read when the datagram is in.
     pub async fn recv_one_with(&mut self, now: impl Fn() -> Receipt) -> std::io::Result<Option<Frame>> {
-        let n = match self.socket.recv_from(&mut self.buf).await {
-            Ok((n, _peer)) => n,
+        let (n, peer) = match self.socket.recv_from(&mut self.buf).await {
+            Ok(got) => got,
             Err(e) if matches!(e.kind(), std::io::ErrorKind::ConnectionReset | std::io::ErrorKind::ConnectionRefused) => {
                 self.socket_errors += 1;
                 return Ok(None);
             }
             Err(e) => return Err(e),
         };
-        Ok(self.validator.datagram_at(&self.buf[..n], now()).ok())
+        Ok(self.validator.datagram_from(&self.buf[..n], now(), Some(peer)).ok())
     }
 
     /// The next datagram that validates.
