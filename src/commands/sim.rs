@@ -23,7 +23,8 @@ use crate::sim::scenario::Scenario;
 /// Arguments of `boxtrack sim`.
 #[derive(Debug, clap::Args)]
 pub struct Args {
-    /// A built-in scenario (paper, figure8, stop-and-go, occlusions, sprint) or a TOML file.
+    /// A built-in scenario (paper, figure8, stop-and-go, occlusions, sprint, u-turn, slalom,
+    /// brake, head-on, pedestrian) or a TOML file.
     #[arg(long, default_value = "paper")]
     pub scenario: String,
     /// Seed (default: the scenario's).
@@ -119,6 +120,7 @@ pub fn main(args: Args) -> anyhow::Result<()> {
             ShapeArg::Box => Shape::Box,
         }),
         reverse_angle_law: false,
+        latency_s: 0.0,
     };
     let variants: Vec<Variant> = if args.compare {
         [(false, Frame::Level), (true, Frame::Level), (false, Frame::Camera), (true, Frame::Camera)]

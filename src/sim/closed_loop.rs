@@ -14,10 +14,14 @@
 //!    stamped `time_boot_ms`), and each second a HEARTBEAT in offboard; at t = 0 a
 //!    heartbeat in position mode, the operator's switch to offboard, and HOME_POSITION.
 //! 3. On a frame, the detector's result through the real camera at that pose, as a
-//!    detection frame captured at t (one box, or none).
+//!    detection frame captured at t (one box, or none). With a detection latency
+//!    (`Variant::latency_s`) the frame waits in a queue and is handed to the core at the
+//!    first tick at or after `t + latency`, still stamped with its capture time t, as a
+//!    detector's frames reach `run`.
 //! 4. The control tick. The setpoint of steps 3–4 (a box's, or the tick's) is flown.
 //! 5. The vehicle follows it for one tick of physics sub-steps.
 
+use std::collections::VecDeque;
 use std::time::Instant;
 
 use mavlink::dialects::ardupilotmega::{
@@ -59,6 +63,9 @@ pub struct Variant {
     pub shape: Option<Shape>,
     /// Reverse the sign of the viewing-angle law (it must then fail; tests only).
     pub reverse_angle_law: bool,
+    /// Detection latency (s): each frame reaches the core this long after its capture,
+    /// stamped with its capture time. 0: in the tick it was captured.
+    pub latency_s: f64,
 }
 
 impl Variant {
@@ -137,6 +144,9 @@ pub struct RunOutput {
     pub samples: Vec<Sample>,
     pub metrics: Metrics,
     pub occlusions: Vec<(f64, f64)>,
+    /// When the filter dropped its state (s), one entry per reset or reinitialisation that
+    /// `Metrics::estimator_resets` counts.
+    pub reset_times_s: Vec<f64>,
 }
 
 /// Errors that stop a run before it starts.
@@ -248,6 +258,13 @@ impl TickView {
 pub fn run(scenario: &Scenario, variant: &Variant, progress: &mut dyn FnMut(f64)) -> Result<RunOutput, RunError> {
     let wall = Instant::now();
     let setup = Setup::new(scenario, variant)?;
+    if !(variant.latency_s.is_finite() && (0.0..=5.0).contains(&variant.latency_s)) {
+        return Err(ConfigError::new("latency_s", format!("must be in 0..=5 s, got {}", variant.latency_s)).into());
+    }
+    let latency_us = t_us(variant.latency_s);
+    let mut in_flight: VecDeque<(u64, Frame)> = VecDeque::new();
+    let mut reset_times_s = Vec::new();
+    let mut resets_seen = 0u64;
     let mount = scenario.mount.mount();
     let k = scenario.camera;
     let mut core = FlightCore::new(core_config(scenario, &setup))?;
@@ -301,16 +318,27 @@ pub fn run(scenario: &Scenario, variant: &Variant, progress: &mut dyn FnMut(f64)
         let detection = is_frame.then(|| detector.detect(t_s, &target, &cam));
         let bbox = detection.and_then(|d| d.bbox);
         if let Some(d) = &detection {
+            let deliver_us = now_us + latency_us;
             let frame = Frame {
                 t_capture_unix_s: now_us as f64 * 1e-6,
-                t_receipt_unix_s: now_us as f64 * 1e-6,
+                t_receipt_unix_s: deliver_us as f64 * 1e-6,
                 time_source: TimeSource::Capture,
                 boxes: d.bbox.iter().map(|b| Candidate { bbox: *b, score: 1.0, class: None, id: None }).collect(),
             };
+            in_flight.push_back((deliver_us, frame));
+        }
+        while in_flight.front().is_some_and(|(due, _)| *due <= now_us) {
+            let (_, frame) = in_flight.pop_front().expect("front exists");
             view.read(&core.handle(now_us, Event::Detections(&frame)));
         }
         view.read(&core.handle(now_us, Event::Tick));
         resets_by_core += view.resets;
+        let c = core.target().estimator().counters();
+        let resets_now = c.resets_gap + c.resets_coast + c.resets_numerical + c.reinit_rejected + c.resets_diverged + resets_by_core;
+        for _ in resets_seen..resets_now {
+            reset_times_s.push(t_s);
+        }
+        resets_seen = resets_now;
         if let Some(SetpointOut::Velocity(sp)) = view.setpoint {
             flown = sp;
         }
@@ -350,11 +378,11 @@ pub fn run(scenario: &Scenario, variant: &Variant, progress: &mut dyn FnMut(f64)
     let occlusions = detector.occlusions().to_vec();
     let mut metrics = summarise(&samples, scenario.metrics.settle_s, &occlusions);
     let c = core.target().estimator().counters();
-    metrics.estimator_resets = c.resets_gap + c.resets_coast + c.resets_numerical + c.reinit_rejected + resets_by_core;
+    metrics.estimator_resets = c.resets_gap + c.resets_coast + c.resets_numerical + c.reinit_rejected + c.resets_diverged + resets_by_core;
     metrics.scenario = scenario.name.clone();
     metrics.seed = setup.seed;
     metrics.wall_s = wall.elapsed().as_secs_f64();
-    Ok(RunOutput { setup, samples, metrics, occlusions })
+    Ok(RunOutput { setup, samples, metrics, occlusions, reset_times_s })
 }
 
 fn step_vehicle(vehicle: &mut Multirotor, sp: &Setpoint, substeps: u32, dt_s: f64) {
