@@ -35,7 +35,8 @@ use crate::sim::scenario::Scenario;
 /// Arguments of `boxtrack fake-detector`.
 #[derive(Debug, clap::Args)]
 pub struct Args {
-    /// A built-in scenario (paper, figure8, stop-and-go, occlusions, sprint) or a TOML file.
+    /// A built-in scenario (paper, figure8, stop-and-go, occlusions, sprint, u-turn, slalom,
+    /// brake, head-on, pedestrian) or a TOML file.
     #[arg(long)]
     pub scenario: String,
     /// MAVLink link to the autopilot (loopback): udpout:127.0.0.1:PORT, udpin:127.0.0.1:PORT

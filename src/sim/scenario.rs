@@ -25,6 +25,11 @@ pub const BUILTIN: &[(&str, &str)] = &[
     ("stop-and-go", include_str!("../../configs/scenarios/stop-and-go.toml")),
     ("occlusions", include_str!("../../configs/scenarios/occlusions.toml")),
     ("sprint", include_str!("../../configs/scenarios/sprint.toml")),
+    ("u-turn", include_str!("../../configs/scenarios/u-turn.toml")),
+    ("slalom", include_str!("../../configs/scenarios/slalom.toml")),
+    ("brake", include_str!("../../configs/scenarios/brake.toml")),
+    ("head-on", include_str!("../../configs/scenarios/head-on.toml")),
+    ("pedestrian", include_str!("../../configs/scenarios/pedestrian.toml")),
 ];
 
 /// Loop rates (`[rates]`).
