@@ -16,6 +16,9 @@ struct Cli {
 enum Command {
     /// Run the closed loop in-process on a scenario (default: the paper's experiment).
     Sim(commands::sim::Args),
+    /// Run the built-in grid of conditions over the built-in scenarios and report the
+    /// operating envelope (table, --json, heat map).
+    Envelope(commands::envelope::Args),
     /// Time the estimator step on a deterministic synthetic stream.
     Bench(commands::bench::Args),
     /// Fly: the live MAVLink runtime for PX4 offboard and ArduPilot GUIDED.
@@ -32,6 +35,7 @@ fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Sim(a) => commands::sim::main(a),
+        Command::Envelope(a) => commands::envelope::main(a),
         Command::Bench(a) => commands::bench::main(a),
         Command::Run(a) => commands::run::main(a),
         Command::CheckConfig(a) => commands::check_config::main(a),

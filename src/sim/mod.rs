@@ -11,9 +11,11 @@
 //! Layout: `rng` (deterministic PRNG), `trajectory` (target motion), `world` (target box,
 //! projection, detector model), `vehicle` (multirotor), `scenario` (TOML files, built-ins),
 //! `metrics` (the per-tick record and every reported figure), `plot` (SVG charts), `record` (CSV and figures),
-//! `closed_loop` (one run of the whole loop).
+//! `closed_loop` (one run of the whole loop), `envelope` (the grid of conditions `boxtrack
+//! envelope` runs, its figures and heat map).
 
 pub mod closed_loop;
+pub mod envelope;
 pub mod metrics;
 pub mod plot;
 pub mod record;
