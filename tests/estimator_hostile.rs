@@ -150,7 +150,7 @@ fn x3_near_zero_far_targets_and_tiny_boxes() {
     // A 1 px² box: a target ≈ 317 m away. Track it while the camera races towards and away.
     let small = BoxPx { x0: u, y0: v, x1: u + 1.0, y1: v + 1.0 };
     let rep = est.step(x.t_s + 0.02, &x.vehicle, Some(&small)).unwrap();
-    assert!(matches!(rep.fusion, Fusion::Initialised { .. }));
+    assert!(matches!(rep.fusion, Fusion::Initialised { .. }), "{rep:?}");
     let mut t = x.t_s + 0.02;
     let mut vehicle = x.vehicle;
     for k in 0..500 {

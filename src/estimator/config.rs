@@ -331,6 +331,46 @@ pub struct EstimatorConfig {
     pub init_x3_rel_std: f64,
     /// Initial standard deviation of each velocity component (m/s).
     pub init_velocity_std_mps: f64,
+    /// Physical bounds on the estimate: outside them the filter resets (`guard`).
+    pub guard: GuardConfig,
+}
+
+/// The divergence guard (`[estimator.guard]`): an estimate outside these bounds is not a
+/// target that exists, so the filter drops it (`ResetReason::Diverged`) and the controller
+/// holds until the next box initialises it afresh. A non-finite state always resets.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct GuardConfig {
+    /// Largest camera-to-target range (m). Default 2000: twice the depth `x3_min_per_m` lets
+    /// a box start a track at (1 km, where a 4.6-m car is under 2 px wide behind a 640-px 80°
+    /// lens), so only a filter that ran away from its boxes reaches it.
+    pub max_range_m: f64,
+    /// Largest target speed (m/s, 3-D). Default 60 (216 km/h).
+    pub max_speed_mps: f64,
+    /// Largest standard deviation of the target position along any axis (m): the square
+    /// root of the largest diagonal entry of the position block of P. Default 10⁵: a box
+    /// that starts a track at 1 km gives an honest ~11 km along the ray (the depth's 30 %
+    /// through the flat model's Jacobian), so this catches a covariance that blew up, not one
+    /// that is merely uncertain.
+    pub max_position_std_m: f64,
+    /// Largest standard deviation of the target velocity along any axis (m/s). Default 100
+    /// (the initial velocity's is `init_velocity_std_mps`, 5).
+    pub max_velocity_std_mps: f64,
+}
+
+impl Default for GuardConfig {
+    fn default() -> Self {
+        Self { max_range_m: 2000.0, max_speed_mps: 60.0, max_position_std_m: 1e5, max_velocity_std_mps: 100.0 }
+    }
+}
+
+impl Validate for GuardConfig {
+    fn validate(&self, key: &str) -> Result<(), ConfigError> {
+        ConfigError::in_range(key, "max_range_m", self.max_range_m, 1.0, 1e6)?;
+        ConfigError::in_range(key, "max_speed_mps", self.max_speed_mps, 0.1, 1e4)?;
+        ConfigError::in_range(key, "max_position_std_m", self.max_position_std_m, 0.01, 1e8)?;
+        ConfigError::in_range(key, "max_velocity_std_mps", self.max_velocity_std_mps, 0.01, 1e4)
+    }
 }
 
 impl Default for EstimatorConfig {
@@ -360,6 +400,7 @@ impl Default for EstimatorConfig {
             x3_min_per_m: 1e-3,
             init_x3_rel_std: 0.3,
             init_velocity_std_mps: 5.0,
+            guard: GuardConfig::default(),
         }
     }
 }
@@ -401,7 +442,15 @@ impl Validate for EstimatorConfig {
         ConfigError::positive(key, "velocity_confident_std_mps", self.velocity_confident_std_mps)?;
         ConfigError::in_range(key, "x3_min_per_m", self.x3_min_per_m, 1e-9, 1.0)?;
         ConfigError::in_range(key, "init_x3_rel_std", self.init_x3_rel_std, 1e-6, 10.0)?;
-        ConfigError::positive(key, "init_velocity_std_mps", self.init_velocity_std_mps)
+        ConfigError::positive(key, "init_velocity_std_mps", self.init_velocity_std_mps)?;
+        self.guard.validate(&ConfigError::key(key, "guard"))?;
+        if self.init_velocity_std_mps >= self.guard.max_velocity_std_mps {
+            return Err(ConfigError::new(
+                ConfigError::key(key, "guard.max_velocity_std_mps"),
+                format!("must be above init_velocity_std_mps ({}), got {}", self.init_velocity_std_mps, self.guard.max_velocity_std_mps),
+            ));
+        }
+        Ok(())
     }
 }
 

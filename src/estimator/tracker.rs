@@ -46,6 +46,10 @@ pub enum ResetReason {
     /// a blackout, typically). Features and position restart from the box; the velocity is
     /// kept.
     Rejected { boxes: u32 },
+    /// The estimate left the physical bounds of `[estimator.guard]` (or went non-finite):
+    /// `what` is `range`, `speed`, `position_std`, `velocity_std` or `non_finite`, `value`
+    /// the offending figure (m, m/s).
+    Diverged { what: &'static str, value: f64 },
 }
 
 /// What a step did with its measurement.
@@ -130,6 +134,8 @@ pub struct Counters {
     pub resets_numerical: u64,
     /// Re-initialisations from a box after `reinit_after_rejected` consecutive rejections.
     pub reinit_rejected: u64,
+    /// Resets by the divergence guard (`ResetReason::Diverged`).
+    pub resets_diverged: u64,
     /// Cholesky factorisations that needed jitter.
     pub cholesky_jitter: u64,
     /// Samples that entered the adaptive-Q window.
@@ -252,7 +258,48 @@ impl TargetEstimator {
 
     /// Advance to `t_s` with the vehicle's pose at `t_s` and fuse `bbox` (real-camera pixels)
     /// if any, else the camera position only. See the module doc of `estimator`.
+    ///
+    /// The divergence guard: if the state this step leaves is outside `[estimator.guard]`'s
+    /// bounds, it is dropped (`Fusion::Reset { reason: Diverged }`), so `estimate()` never
+    /// returns such an estimate; the next box initialises afresh.
     pub fn step(&mut self, t_s: f64, vehicle: &VehicleState, bbox: Option<&BoxPx>) -> Result<StepReport, EstimatorError> {
+        let report = self.step_unguarded(t_s, vehicle, bbox)?;
+        match self.estimate().and_then(|e| self.out_of_bounds(&e)) {
+            None => Ok(report),
+            Some((what, value)) => {
+                self.counters.resets_diverged += 1;
+                self.reset();
+                Ok(StepReport { t_s, dt_s: report.dt_s, fusion: Fusion::Reset { reason: ResetReason::Diverged { what, value } }, innovation: None, q_adapted: false, inputs: None })
+            }
+        }
+    }
+
+    /// Which bound of `[estimator.guard]` an estimate breaks, and by what value.
+    fn out_of_bounds(&self, e: &Estimate) -> Option<(&'static str, f64)> {
+        let g = &self.cfg.guard;
+        if !(e.x.iter().all(|v| v.is_finite()) && e.P.iter().all(|v| v.is_finite()) && e.range_m.is_finite()) {
+            return Some(("non_finite", f64::NAN));
+        }
+        if e.range_m > g.max_range_m {
+            return Some(("range", e.range_m));
+        }
+        let speed = e.v_q_ned_mps.norm();
+        if speed > g.max_speed_mps {
+            return Some(("speed", speed));
+        }
+        let max_std = |start: usize| (start..start + 3).map(|i| e.P[(i, i)]).fold(0.0, f64::max).sqrt();
+        let p_std = max_std(POS);
+        if p_std > g.max_position_std_m {
+            return Some(("position_std", p_std));
+        }
+        let v_std = max_std(VEL);
+        if v_std > g.max_velocity_std_mps {
+            return Some(("velocity_std", v_std));
+        }
+        None
+    }
+
+    fn step_unguarded(&mut self, t_s: f64, vehicle: &VehicleState, bbox: Option<&BoxPx>) -> Result<StepReport, EstimatorError> {
         if let Err(e) = self.check_inputs(t_s, vehicle, bbox) {
             self.counters.rejected_inputs += 1;
             return Err(e);
