@@ -15,7 +15,9 @@
 //! random blackouts of exactly 1, 2, 4 s every 6–10 s from 8 s on (replacing the scenario's
 //! own); 40 % dropout with 4-s blackouts; the real target ×0.7 and ×1.3 the size the
 //! estimator is told; camera setups 1 m up level with d_exp 5.5 m, 6 m up 30° down with
-//! d_exp 12 m, 20 m up 45° down with d_exp 25 m; vehicle velocity response τ 0.3 and 0.8 s;
+//! d_exp 12 m, 20 m up 45° down with d_exp 25 m (d_exp is then the range along the tilted
+//! axis, on which the controller holds the target: `x2* = 0` in the estimator frame, which
+//! keeps the mount's tilt; the vehicle starts `height` up at range d_exp); vehicle velocity response τ 0.3 and 0.8 s;
 //! detection latency 0 and 80 ms. A condition that leaves a scenario as it was (2 px on a
 //! 2-px scenario, τ 0.3 on a τ-0.3 vehicle) is the `base` cell and is not run twice. Runs
 //! are cut to `duration_cap_s` (the command's `--duration`).
@@ -28,8 +30,8 @@
 //!   [`BLACKOUT_GRACE_S`] after one.
 //! - `reacquired_pct`: blackouts that ended and were followed by a detection before the next
 //!   one, in % of the blackouts that ended (NaN, shown `–`, when there were none).
-//! - `min_range`: the smallest horizontal distance from the camera to the target's centre
-//!   over the whole run, divided by the controller's `d_exp` (a near pass is a crash).
+//! - `min_range`: the smallest distance from the camera to the target's centre over the whole
+//!   run, divided by the controller's `d_exp` (a near pass is a crash).
 //! - `max_tilt_deg`: the vehicle's largest tilt.
 //!
 //! # Targets (judged on the worst seed; a NaN fails)
@@ -133,19 +135,21 @@ impl Condition {
                     (s.target.ground_d_m - p[2] - height_m).abs() < 1e-9
                 };
                 if !same {
+                    // The estimator frame keeps the mount's tilt (`R_nv = Rz(yaw) R_bc`), so
+                    // the controller's x3* = 1/d_exp is a depth along the tilted axis and x2* = 0
+                    // puts the target on it: d_exp is the range along the camera's axis, and
+                    // the vehicle settles where the target is seen on the axis.
                     s.mount.pitch_up_deg = -pitch_down_deg;
-                    // Keep the start bearing from the target to the vehicle; put the vehicle at
-                    // d_exp from the target's centre, `height_m` above the ground.
+                    s.controller.d_exp_m = d_exp_m;
+                    // Start `height_m` above the ground at range d_exp from the target's centre,
+                    // on the start bearing from the target to the vehicle.
                     let t = s.target.position_ne_m;
                     let p = s.vehicle.position_ned_m;
                     let (dn, de) = (p[0] - t[0], p[1] - t[1]);
                     let r = (dn * dn + de * de).sqrt().max(1e-9);
-                    s.vehicle.position_ned_m = [t[0] + dn / r * d_exp_m, t[1] + de / r * d_exp_m, s.target.ground_d_m - height_m];
-                    s.controller.d_exp_m = d_exp_m;
-                    // Hold the target's centre where it is seen from there: x2 = Y/Z in the
-                    // level camera (Y down), the centre half the told height above the ground.
-                    let centre_below_m = height_m - 0.5 * s.estimator.target.height_m;
-                    s.controller.x2_star = centre_below_m / d_exp_m;
+                    let above_centre_m = height_m - 0.5 * s.target.height_m;
+                    let horizontal_m = (d_exp_m * d_exp_m - above_centre_m * above_centre_m).max(0.0).sqrt();
+                    s.vehicle.position_ned_m = [t[0] + dn / r * horizontal_m, t[1] + de / r * horizontal_m, s.target.ground_d_m - height_m];
                 }
             }
             Condition::VelocityTau { s: tau } => s.vehicle.velocity_tau_s = tau,
@@ -227,7 +231,7 @@ impl RunFigures {
         let inside = |t: f64| out.occlusions.iter().any(|&(a, b)| t >= a && t < b + BLACKOUT_GRACE_S);
         let resets_outside = out.reset_times_s.iter().filter(|&&t| !inside(t)).count();
         let d_exp = out.setup.controller.d_exp_m;
-        let min_range = out.samples.iter().map(|s| s.true_distance_m()).fold(f64::INFINITY, f64::min) / d_exp;
+        let min_range = out.samples.iter().map(|s| (s.truth_centre_ned_m - s.r_c_ned_m).norm()).fold(f64::INFINITY, f64::min) / d_exp;
         Self {
             seed: m.seed,
             in_view_pct: m.in_fov_pct,
@@ -585,7 +589,9 @@ mod tests {
         assert_eq!(s.estimator.target, base.estimator.target);
         let (s, _) = Condition::Camera { height_m: 6.0, pitch_down_deg: 30.0, d_exp_m: 12.0 }.apply(&base);
         assert_eq!(s.mount.pitch_up_deg, -30.0);
-        assert_eq!(s.vehicle.position_ned_m, [12.0, 0.0, -6.0]);
+        let p = s.vehicle.position_ned_m;
+        assert_eq!(p[2], -6.0);
+        assert!(((p[0].powi(2) + (6.0 - 0.75f64).powi(2)).sqrt() - 12.0).abs() < 1e-9, "{p:?}");
         assert_eq!(s.controller.d_exp_m, 12.0);
         let (_, l) = Condition::Latency { s: 0.08 }.apply(&base);
         assert_eq!(l, 0.08);
