@@ -521,7 +521,7 @@ pub fn heat_map(results: &[CellResult]) -> String {
     let mut s = format!(
         "<svg xmlns=\"http://www.w3.org/2000/svg\" width=\"{width}\" height=\"{height}\" font-family=\"sans-serif\" font-size=\"11\">\n<rect width=\"100%\" height=\"100%\" fill=\"white\"/>\n"
     );
-    s.push_str(&format!("<text x=\"4\" y=\"14\" font-size=\"13\">boxtrack envelope: worst seed per cell (green: meets the target; yellow→red: further off; grey: no target)</text>\n"));
+    s.push_str("<text x=\"4\" y=\"14\" font-size=\"13\">boxtrack envelope: worst seed per cell (green: meets the target; yellow→red: further off; grey: no target)</text>\n");
     for (j, c) in cols.iter().enumerate() {
         let x = name_w + sq_w * j as f64 + sq_w / 2.0;
         let t = c.target.map(|t| format!("{}{}", if c.better == Better::Higher { "≥" } else { "≤" }, fmt(c, t))).unwrap_or_default();
