@@ -6,6 +6,7 @@
 
 use std::net::SocketAddr;
 
+use serde_json::value::RawValue;
 use serde_json::{Map, Value};
 
 use super::warn::WarnLimiter;
@@ -58,6 +59,8 @@ pub struct Validator {
     current: usize,
     counters: DetectionCounters,
     warn: WarnLimiter,
+    /// Boxes parsed per datagram (`with_max_boxes`).
+    max_boxes: usize,
 }
 
 /// When a datagram arrived: the runtime's clock, and how far the companion's wall clock
@@ -154,19 +157,96 @@ fn quote_non_finite(text: &str) -> Option<String> {
     changed.then_some(out)
 }
 
-fn parse_object(bytes: &[u8]) -> Result<Map<String, Value>, DropReason> {
-    let value = match serde_json::from_slice::<Value>(bytes) {
+/// A datagram's top level: its small fields parsed, its detection list left as raw JSON
+/// text, so that boxes beyond the cap cost a scan, not a parse.
+struct Datagram {
+    fields: Map<String, Value>,
+    detections: Option<Box<RawValue>>,
+}
+
+fn parse_object(bytes: &[u8]) -> Result<Datagram, DropReason> {
+    type Top = std::collections::BTreeMap<String, Box<RawValue>>;
+    let top = match serde_json::from_slice::<Top>(bytes) {
         Ok(v) => v,
         Err(_) => {
             let text = std::str::from_utf8(bytes).map_err(|_| DropReason::Malformed)?;
             let fixed = quote_non_finite(text).ok_or(DropReason::Malformed)?;
-            serde_json::from_str::<Value>(&fixed).map_err(|_| DropReason::Malformed)?
+            serde_json::from_str::<Top>(&fixed).map_err(|_| DropReason::Malformed)?
         }
     };
-    match value {
-        Value::Object(m) => Ok(m),
-        _ => Err(DropReason::Malformed),
+    let mut fields = Map::new();
+    let mut detections = None;
+    for (key, raw) in top {
+        if key == "detections" {
+            detections = Some(raw);
+        } else {
+            fields.insert(key, parse_value(raw.get()).ok_or(DropReason::Malformed)?);
+        }
     }
+    Ok(Datagram { fields, detections })
+}
+
+/// The first `cap` elements of a JSON list, parsed, and how many more there were; `None` if
+/// the text is not a list.
+fn first_boxes(raw: &RawValue, cap: usize) -> Option<(Vec<Value>, usize)> {
+    let (items, extra) = split_list(raw.get(), cap)?;
+    Some((items.into_iter().map(|t| parse_value(t).unwrap_or(Value::Null)).collect(), extra))
+}
+
+/// Splits the text of a JSON list (already known to be valid JSON) into the texts of its
+/// first `cap` elements, and counts the rest: one pass over the bytes, nothing parsed.
+fn split_list(text: &str, cap: usize) -> Option<(Vec<&str>, usize)> {
+    let b = text.as_bytes();
+    let start = b.iter().position(|c| !c.is_ascii_whitespace())?;
+    if b[start] != b'[' {
+        return None;
+    }
+    let (mut items, mut extra): (Vec<&str>, usize) = (Vec::new(), 0);
+    fn push<'t>(item: &'t str, cap: usize, items: &mut Vec<&'t str>, extra: &mut usize) {
+        let item = item.trim();
+        if item.is_empty() {
+        } else if items.len() < cap {
+            items.push(item);
+        } else {
+            *extra += 1;
+        }
+    }
+    let (mut depth, mut in_string, mut escaped) = (0usize, false, false);
+    let mut item_start = start + 1;
+    for (i, &c) in b.iter().enumerate().skip(start) {
+        if in_string {
+            match c {
+                _ if escaped => escaped = false,
+                b'\\' => escaped = true,
+                b'"' => in_string = false,
+                _ => {}
+            }
+            continue;
+        }
+        match c {
+            b'"' => in_string = true,
+            b'[' | b'{' => depth += 1,
+            b']' | b'}' => {
+                depth -= 1;
+                if depth == 0 {
+                    push(&text[item_start..i], cap, &mut items, &mut extra);
+                    break;
+                }
+            }
+            b',' if depth == 1 => {
+                push(&text[item_start..i], cap, &mut items, &mut extra);
+                item_start = i + 1;
+            }
+            _ => {}
+        }
+    }
+    Some((items, extra))
+}
+
+/// One JSON value, with bare non-finite tokens (`NaN`, `1e999`) understood as strings that
+/// the checks then count as non-finite.
+fn parse_value(text: &str) -> Option<Value> {
+    serde_json::from_str::<Value>(text).ok().or_else(|| serde_json::from_str::<Value>(&quote_non_finite(text)?).ok())
 }
 
 impl Validator {
@@ -182,8 +262,16 @@ impl Validator {
             current: 0,
             counters: DetectionCounters::default(),
             warn,
+            max_boxes: usize::MAX,
             cfg,
         }
+    }
+
+    /// Parses at most `n` boxes of a datagram; the rest are counted in `boxes_capped`
+    /// (`[runtime] max_boxes_per_frame`: the flight core would not consider them).
+    pub fn with_max_boxes(mut self, n: usize) -> Self {
+        self.max_boxes = n.max(1);
+        self
     }
 
     /// Per sender: frames accepted and dropped (at most `MAX_SENDERS`; senders refused by
@@ -278,7 +366,7 @@ impl Validator {
             return Err(self.drop_frame(DropReason::NotAllowed, &format!("sender {a} is not in allow_from"), now_unix_s));
         }
         self.select_sender(from, now_unix_s);
-        let obj = match parse_object(bytes) {
+        let Datagram { fields: obj, detections } = match parse_object(bytes) {
             Ok(o) => o,
             Err(r) => return Err(self.drop_frame(r, "not a JSON object", now_unix_s)),
         };
@@ -289,7 +377,7 @@ impl Validator {
         if let Err(r) = self.check_size(&obj) {
             return Err(self.drop_frame(r, "fields `w`/`h` (image size)", now_unix_s));
         }
-        let Some(Value::Array(list)) = obj.get("detections") else {
+        let Some((list, capped)) = detections.as_deref().and_then(|raw| first_boxes(raw, self.max_boxes)) else {
             return Err(self.drop_frame(DropReason::WrongType, "field `detections` must be a list", now_unix_s));
         };
         let (t_capture, source) = match t.map(|t| self.map_capture(t, rx)) {
@@ -300,8 +388,9 @@ impl Validator {
         if let Err(r) = self.check_time(t_capture, now_unix_s) {
             return Err(self.drop_frame(r, &format!("capture time {t_capture:.6} at {now_unix_s:.6}"), now_unix_s));
         }
+        self.counters.boxes_capped += capped as u64;
         let mut boxes = Vec::with_capacity(list.len());
-        for item in list {
+        for item in &list {
             match self.candidate(item) {
                 Ok(c) if self.wanted_class(&c) => boxes.push(c),
                 Ok(_) => self.counters.boxes_other_class += 1,
@@ -391,6 +480,30 @@ impl Validator {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_list_is_split_at_its_own_commas_only_and_capped() {
+        let text = r#" [ {"class": "a,b]", "x0": [1, 2]}, {"class": "q\"}{,"} ,3, [] ] "#;
+        let (items, extra) = split_list(text, 10).unwrap();
+        assert_eq!(items, vec![r#"{"class": "a,b]", "x0": [1, 2]}"#, r#"{"class": "q\"}{,"}"#, "3", "[]"]);
+        assert_eq!(extra, 0);
+        let (items, extra) = split_list(text, 2).unwrap();
+        assert_eq!((items.len(), extra), (2, 2));
+        assert_eq!(split_list("[]", 5), Some((vec![], 0)));
+        assert_eq!(split_list(r#"{"a": 1}"#, 5), None);
+    }
+
+    #[test]
+    fn boxes_beyond_the_cap_are_counted_not_parsed() {
+        let mut v = Validator::new(DetectionConfig::default(), &Intrinsics::default()).with_max_boxes(2);
+        let b = r#"{"x0": 10, "y0": 10, "x1": 50, "y1": 50}"#;
+        let bad = r#"{"x0": "not a number"}"#;
+        let d = format!(r#"{{"t": 100.0, "detections": [{b}, {b}, {bad}, {bad}, {b}]}}"#);
+        let f = v.datagram(d.as_bytes(), 100.01).unwrap();
+        assert_eq!(f.boxes.len(), 2);
+        let c = v.counters();
+        assert_eq!((c.boxes_capped, c.total_boxes_dropped()), (3, 0), "the bad boxes past the cap are never judged");
+    }
 
     const NOW: f64 = 1_765_584_000.2;
 

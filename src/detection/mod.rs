@@ -170,6 +170,8 @@ pub struct DetectionCounters {
     pub boxes_clipped: u64,
     /// Valid boxes removed because their class is not one of `classes`.
     pub boxes_other_class: u64,
+    /// Boxes beyond the per-frame cap (`Validator::with_max_boxes`), not parsed.
+    pub boxes_capped: u64,
     pub boxes_dropped: [u64; DropReason::COUNT],
 }
 

@@ -58,6 +58,12 @@ impl UdpSource {
         Ok(UdpSource { socket, validator: Validator::new(cfg, intrinsics), buf: vec![0; 65_536], socket_errors: 0 })
     }
 
+    /// Parses at most `n` boxes per datagram (`Validator::with_max_boxes`).
+    pub fn with_max_boxes(mut self, n: usize) -> Self {
+        self.validator = self.validator.with_max_boxes(n);
+        self
+    }
+
     pub fn local_addr(&self) -> std::io::Result<SocketAddr> {
         self.socket.local_addr()
     }

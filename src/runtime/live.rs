@@ -336,9 +336,12 @@ impl Live {
             DetectionSource::Udp => Detections::Udp(
                 UdpSource::bind(cfg.detection.clone(), &cfg.camera.intrinsics)
                     .await
-                    .map_err(|source| RunError::Detection { addr: cfg.detection.bind.clone(), source })?,
+                    .map_err(|source| RunError::Detection { addr: cfg.detection.bind.clone(), source })?
+                    .with_max_boxes(cfg.runtime.max_boxes_per_frame),
             ),
-            DetectionSource::Camera => Detections::Camera(Validator::new(cfg.detection.clone(), &cfg.camera.intrinsics)),
+            DetectionSource::Camera => Detections::Camera(
+                Validator::new(cfg.detection.clone(), &cfg.camera.intrinsics).with_max_boxes(cfg.runtime.max_boxes_per_frame),
+            ),
         };
         let clock = CoreClock::start();
         let tlog_path = cfg.tlog.resolve(clock.start_unix_us as f64 * 1e-6);
@@ -440,7 +443,7 @@ impl Live {
         s.detection_selected = t.offered;
         s.boxes_fused = t.fused;
         s.boxes_rejected = t.rejected;
-        s.boxes_capped = t.boxes_capped;
+        s.boxes_capped = t.boxes_capped + d.boxes_capped;
         s.estimates_recorded = c.estimates_recorded;
         s.track_fell_back_to_hold = c.track_fell_back_to_hold;
         s.non_finite_setpoints += c.non_finite_setpoints;
