@@ -126,3 +126,61 @@ async fn signing_accepts_signed_and_rejects_unsigned_when_required() {
         assert!(s.received.iter().all(|r| r.signed), "everything we send is signed");
     });
 }
+
+/// Telemetry stops while heartbeats go on (the critical finding): within
+/// `pose_max_age_s` of the last sample every setpoint is the hold (velocity mode) or a level
+/// attitude (body-rate mode), the GCS hears why, and tracking resumes when telemetry does.
+async fn stale_pose_case(mode: boxtrack::runtime::config::CommandMode) {
+    use boxtrack::runtime::config::CommandMode;
+    let fake = FakeAutopilot::start(FakeConfig { operator_engages: true, ..FakeConfig::px4() }).await;
+    let mut c = config_for(&fake, EngageMode::Manual);
+    c.runtime.mode = mode;
+    c.runtime.lost_s = 60.0;
+    let run = runtime::start(c).await.unwrap();
+    // A car right of the centre: tracking yaws right.
+    let _boxes = DetectionSender::start_offset(run.detection_addr.unwrap(), 50.0, 60.0).await;
+    fake.wait_until(T, "tracking", |s| said(s, "tracking")).await;
+    let n = fake.with(|s| s.count(is_setpoint));
+    fake.wait_until(T, "tracking setpoints", |s| s.count(is_setpoint) >= n + 25).await;
+    fake.set_telemetry(false);
+    let stopped = std::time::Instant::now();
+    fake.wait_until(T, "pose stale said", |s| said(s, "pose stale")).await;
+    // Judge from 0.5 s after the last sample (pose_max_age_s = 0.3 s, plus the slew).
+    let judged_from = stopped + Duration::from_millis(800);
+    let n = fake.with(|s| s.count(is_setpoint));
+    fake.wait_until(T, "1.5 s more of the stream", |s| s.count(is_setpoint) >= n + 60).await;
+    fake.with(|s| {
+        let after: Vec<_> = s.received.iter().filter(|r| r.at > judged_from && is_setpoint(&r.msg)).collect();
+        assert!(after.len() >= 30, "the stream goes on: {}", after.len());
+        for r in after {
+            match (&r.msg, mode) {
+                (MavMessage::SET_POSITION_TARGET_LOCAL_NED(p), CommandMode::Velocity) => {
+                    assert_eq!([p.vx, p.vy, p.vz, p.yaw_rate], [0.0; 4], "stale pose: only the hold");
+                }
+                (MavMessage::SET_ATTITUDE_TARGET(a), CommandMode::BodyRate) => {
+                    assert_eq!(a.type_mask.bits(), 7, "attitude, not rates: {a:?}");
+                    let (w, x, y, z) = (a.q[0] as f64, a.q[1] as f64, a.q[2] as f64, a.q[3] as f64);
+                    let q = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(w, x, y, z));
+                    let (roll, pitch, _) = q.euler_angles();
+                    assert!(roll.abs() < 1e-6 && pitch.abs() < 1e-6, "level: {a:?}");
+                }
+                (m, _) => panic!("unexpected setpoint {m:?}"),
+            }
+        }
+    });
+    fake.set_telemetry(true);
+    fake.wait_until(T, "resumed", |s| said(s, "resumed")).await;
+    let summary = run.shutdown().await.unwrap();
+    assert!(summary.stale_pose_setpoints >= 30, "{summary:?}");
+    assert_eq!(summary.non_finite_setpoints, 0);
+}
+
+#[tokio::test]
+async fn telemetry_stopped_with_heartbeats_on_holds_in_velocity_mode() {
+    stale_pose_case(boxtrack::runtime::config::CommandMode::Velocity).await;
+}
+
+#[tokio::test]
+async fn telemetry_stopped_with_heartbeats_on_levels_in_body_rate_mode() {
+    stale_pose_case(boxtrack::runtime::config::CommandMode::BodyRate).await;
+}
