@@ -24,4 +24,5 @@ pub mod link;
 pub mod replay;
 pub mod runtime;
 pub mod sim;
+pub mod small_list;
 pub mod tlog;

@@ -76,7 +76,7 @@ impl Harness {
 
     fn feed(&mut self, event: Event<'_>) -> Actions {
         let a = self.core.handle(self.t_us, event);
-        self.said.extend(a.iter().copied());
+        self.said.extend(a.iter());
         a
     }
 
@@ -133,7 +133,7 @@ impl Harness {
 }
 
 fn setpoints(a: &Actions) -> Vec<SetpointOut> {
-    a.iter().filter_map(|x| if let Action::Setpoint { out, .. } = x { Some(*out) } else { None }).collect()
+    a.iter().filter_map(|x| if let Action::Setpoint { out, .. } = x { Some(out) } else { None }).collect()
 }
 
 fn velocity(sp: &SetpointOut) -> [f64; 4] {
@@ -326,7 +326,7 @@ fn a_flood_of_boxes_is_capped_per_frame_and_still_tracks_the_target() {
         h.ap(&m);
     }
     let a = h.feed(Event::Detections(&f));
-    let offered = a.iter().find_map(|x| if let Action::RecordDetection { offered } = x { Some(*offered) } else { None });
+    let offered = a.iter().find_map(|x| if let Action::RecordDetection { offered } = x { Some(offered) } else { None });
     assert_eq!(offered, Some(Some(7)), "the car, by the gate");
     assert_eq!(h.core.target().counters().boxes_capped, 900 - 32);
 }

@@ -53,6 +53,7 @@ use crate::geometry::{CameraMount, VehicleState};
 use crate::link::flavour::{Autopilot, ModeRequest, Unsupported, Vehicle};
 use crate::link::vehicle::{VehicleConfig, VehicleTracker};
 use crate::runtime::config::{CommandMode, RunConfig, RuntimeConfig};
+use crate::small_list::SmallList;
 use crate::runtime::supervisor::{self, Command, Engagement, ModeGoal, Phase, Status, Supervisor, VehicleMode};
 use crate::tlog::records::FusionCode;
 
@@ -196,45 +197,13 @@ pub enum Action {
     RecordReset,
 }
 
-/// A small inline list of actions: no heap per event.
-#[derive(Debug, Clone)]
-pub struct Actions {
-    buf: [Option<Action>; Self::CAP],
-    len: usize,
-}
-
-impl Default for Actions {
-    fn default() -> Self {
-        Self { buf: [None; Self::CAP], len: 0 }
-    }
-}
+/// The actions of one event, inline: no heap per event.
+pub type Actions = SmallList<Action, 24>;
 
 impl Actions {
-    const CAP: usize = 24;
-
-    fn push(&mut self, a: Action) {
-        debug_assert!(self.len < Self::CAP, "too many actions for one event");
-        if self.len < Self::CAP {
-            self.buf[self.len] = Some(a);
-            self.len += 1;
-        }
-    }
-
-    pub fn iter(&self) -> impl Iterator<Item = &Action> + '_ {
-        self.buf[..self.len].iter().flatten()
-    }
-
-    pub fn len(&self) -> usize {
-        self.len
-    }
-
-    pub fn is_empty(&self) -> bool {
-        self.len == 0
-    }
-
     /// The last setpoint among the actions, if any.
     pub fn setpoint(&self) -> Option<SetpointOut> {
-        self.iter().filter_map(|a| if let Action::Setpoint { out, .. } = a { Some(*out) } else { None }).last()
+        self.iter().filter_map(|a| if let Action::Setpoint { out, .. } = a { Some(out) } else { None }).last()
     }
 }
 

@@ -509,7 +509,7 @@ impl Live {
     async fn feed_at(&mut self, now_us: u64, event: Event<'_>, frame: Option<(&DetFrame, f64)>) -> Result<(), RunError> {
         let actions = self.core.handle(now_us, event);
         for a in actions.iter() {
-            match *a {
+            match a {
                 Action::Setpoint { out, cmd, box_triggered } => {
                     let sent = self.send_setpoint(out, cmd).await?;
                     if let (true, true, Some((_, t_rx))) = (sent, box_triggered, frame) {

@@ -37,6 +37,7 @@
 use serde::{Deserialize, Serialize};
 
 use super::config::RuntimeConfig;
+use crate::small_list::SmallList;
 
 /// How boxtrack gets control of the vehicle.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -251,41 +252,8 @@ pub enum Action {
     ResetEstimator,
 }
 
-/// A small inline list of actions (no heap on the control path).
-#[derive(Debug, Clone, Default)]
-pub struct Actions {
-    buf: [Option<Action>; Self::CAP],
-    len: usize,
-}
-
-impl Actions {
-    const CAP: usize = 12;
-
-    fn push(&mut self, a: Action) {
-        // The state machine emits at most a handful per event; overflow is a bug.
-        debug_assert!(self.len < Self::CAP, "too many actions");
-        if self.len < Self::CAP {
-            self.buf[self.len] = Some(a);
-            self.len += 1;
-        }
-    }
-
-    pub fn iter(&self) -> impl Iterator<Item = Action> + '_ {
-        self.buf[..self.len].iter().flatten().copied()
-    }
-
-    pub fn len(&self) -> usize {
-        self.len
-    }
-
-    pub fn is_empty(&self) -> bool {
-        self.len == 0
-    }
-
-    pub fn contains(&self, a: &Action) -> bool {
-        self.iter().any(|x| x == *a)
-    }
-}
+/// The actions of one event, inline (no heap on the control path).
+pub type Actions = SmallList<Action, 12>;
 
 /// The state machine. Times are seconds on the driver's monotonic clock.
 #[derive(Debug, Clone)]

@@ -243,9 +243,9 @@ impl TickView {
     fn read(&mut self, actions: &Actions) {
         for a in actions.iter() {
             match a {
-                Action::Setpoint { out, .. } => self.setpoint = Some(*out),
+                Action::Setpoint { out, .. } => self.setpoint = Some(out),
                 Action::RecordEstimate { nis: Some(nis), code: FusionCode::Fused | FusionCode::RejectedNis, .. } => {
-                    self.nis = Some((*nis, 3));
+                    self.nis = Some((nis, 3));
                 }
                 Action::RecordReset => self.resets += 1,
                 _ => {}
