@@ -16,12 +16,13 @@
 //!
 //! Without filterpy the test FAILS (run `bash .ci/run`, which builds `sitl/.venv`).
 //!
-//! # The oracle for the default filter (`the_default_filter_…`, `the_flown_filter_…`)
+//! # The oracle for the default filter (`the_default_filter_…`, `the_flat_variant_…`)
 //!
-//! `EstimatorConfig::default()` (flat model, level frame, structured Q, `nis_scale`, NIS gate,
-//! re-initialisation after 10 rejected boxes, camera position fused while coasting) and the
-//! configuration `configs/scenarios/*.toml` fly (the same with the 3-D box model, edge-noise
-//! area R, 2 px² centre variances, no camera-position fusion while coasting) are replayed
+//! `EstimatorConfig::default()` — the one configuration that flies (3-D box model, level
+//! frame, structured Q, `nis_scale`, edge-noise area R, 2 px² centre variances, NIS gate,
+//! re-initialisation after 10 rejected boxes, prediction only while coasting) — and its flat
+//! variant (the paper's flat target and fixed R, the camera position fused while coasting:
+//! the code paths the default does not reach) are replayed
 //! through `tests/golden/filterpy_default.py` (trace v2, `trace::record_replay`) over the golden
 //! stream with dropouts, single outliers and one burst of 16 shifted boxes (two
 //! re-initialisations each).
@@ -164,11 +165,11 @@ fn matches_filterpy_with_the_paper_defaults() {
 /// Agreement for the default filter, in the same per-element relative measure as `TOL`.
 /// Looser than the paper's 1e-9 because rounding is amplified more: the structured Q gives
 /// the target position no noise of its own, so right after an initialisation the prior's
-/// correlation matrix has a condition number up to 6e4 (default) / 1.6e5 (flown), against
-/// ≈ 60 at the median, and the fixed 500 px⁴ area R (default) shrinks x3's variance by ~10⁶
-/// in one update. Measured: Rust against the oracle 1.4e-9 (x) / 4.2e-10 (P) worst over
-/// 2,499 steps (default), 2.1e-10 / 6.5e-10 (flown); and the oracle against ITSELF with x0
-/// and P0 perturbed by one ulp, 2.5e-10 (default) / 1e-11 (flown) — that is the rounding
+/// correlation matrix has a condition number up to 1.6e5 (default) / 6e4 (flat), against
+/// ≈ 60 at the median, and the fixed 500 px⁴ area R (flat) shrinks x3's variance by ~10⁶
+/// in one update. Measured: Rust against the oracle 2.1e-10 (x) / 6.5e-10 (P) worst over
+/// 2,499 steps (default), 1.4e-9 / 4.2e-10 (flat); and the oracle against ITSELF with x0
+/// and P0 perturbed by one ulp, 1e-11 (default) / 2.5e-10 (flat) — that is the rounding
 /// floor of two exact implementations. 1e-7 is 70× the worst measured; the smallest model
 /// error tried moves the NIS within the first steps by ≥ 9e-5 relative (edge-noise R 1% high:
 /// 9e-5; `nis_scale` gain 1% high: 2.5e-4 at its first adaptation; heading-term step 0.02
@@ -240,19 +241,25 @@ fn golden_scene() -> SyntheticConfig {
     SyntheticConfig { steps: 2500, dropout_prob: 0.1, outlier_every: 97, tilt_amplitude_rad: 0.08, ..SyntheticConfig::default() }
 }
 
+/// The one configuration boxtrack flies (`EstimatorConfig::default()`, what every scenario and
+/// shipped config runs and `boxtrack envelope` measures): the box model, edge-noise area R,
+/// 2 px² centre variances, no camera-position fusion while coasting.
 #[test]
 fn the_default_filter_matches_its_filterpy_oracle() {
-    compare_default(EstimatorConfig::default(), golden_scene(), "default");
+    let cfg = EstimatorConfig::default();
+    assert_eq!((cfg.target.shape, cfg.r_area, cfg.coast_fuse_rc), (Shape::Box, AreaNoise::EdgeNoise, false), "the oracle's scene is the box model's");
+    let scene = SyntheticConfig { edge_noise_px: cfg.edge_noise_px, target: cfg.target, ..golden_scene() };
+    compare_default(cfg, scene, "default");
 }
 
-/// What `configs/scenarios/*.toml` fly: the default with the box model, edge-noise area R,
-/// 2 px² centre variances and no camera-position fusion while coasting.
+/// The same filter with the paper's measurement model: the flat target, the fixed R
+/// (`20, 20, 500 px⁴`) and the camera position fused while coasting — the oracle's flat rows
+/// of h, the box de-roll, the fixed area R and the box-less r_c update, which the default
+/// does not reach.
 #[test]
-fn the_flown_filter_matches_its_filterpy_oracle() {
-    let mut cfg = EstimatorConfig { r_area: AreaNoise::EdgeNoise, edge_noise_px: 2.0, coast_fuse_rc: false, ..EstimatorConfig::default() };
-    cfg.r_diag[0] = 2.0;
-    cfg.r_diag[1] = 2.0;
-    cfg.target.shape = Shape::Box;
-    let scene = SyntheticConfig { edge_noise_px: 2.0, target: cfg.target, ..golden_scene() };
-    compare_default(cfg, scene, "flown");
+fn the_flat_variant_matches_its_filterpy_oracle() {
+    let mut cfg = EstimatorConfig { r_area: AreaNoise::Fixed, coast_fuse_rc: true, ..EstimatorConfig::default() };
+    cfg.r_diag = [20.0, 20.0, 500.0, 1e-4, 1e-4, 1e-4];
+    cfg.target.shape = Shape::Flat;
+    compare_default(cfg, golden_scene(), "flat");
 }

@@ -4,6 +4,7 @@
 
 use boxtrack::camera::Intrinsics;
 use boxtrack::estimator::synthetic::{stream, SyntheticConfig};
+use boxtrack::estimator::config::{AreaNoise, Shape};
 use boxtrack::estimator::{EstimatorConfig, Fusion, ResetReason, TargetEstimator};
 use boxtrack::geometry::CameraMount;
 use boxtrack::sim::closed_loop::{run, Variant};
@@ -48,8 +49,9 @@ fn a_speed_bound_is_never_exceeded_by_a_returned_estimate() {
     assert!(est.counters().resets_diverged > 0, "{:?}", est.counters());
 }
 
-/// The case: the estimator's defaults (the paper's 500-px⁴ area noise, the flat model,
-/// camera position fused while coasting) on `paper` with 6 px of edge noise, seed 1 — the
+/// The case: the estimator's defaults as they were then (the paper's 500-px⁴ area
+/// noise, the flat model, camera position fused while coasting; the defaults are now the box
+/// model the scenarios flew) on `paper` with 6 px of edge noise, seed 1 — the
 /// target is lost again and again. With today's flight core the worst unguarded estimate is
 /// no longer 10⁷⁰ m away, but it says the sedan drives at ~18 m/s (it never exceeds 4): so
 /// the guard is set to 10 m/s here and must hold it. Unguarded, the same run returns
@@ -59,7 +61,9 @@ fn a_speed_bound_is_never_exceeded_by_a_returned_estimate() {
 fn the_defaults_at_6_px_never_fly_an_absurd_estimate() {
     let (mut s, _) = Scenario::load("paper").unwrap();
     s.duration_s = 30.0;
-    s.estimator = EstimatorConfig::default();
+    s.estimator = EstimatorConfig { r_area: AreaNoise::Fixed, coast_fuse_rc: true, ..EstimatorConfig::default() };
+    s.estimator.r_diag = [20.0, 20.0, 500.0, 1e-4, 1e-4, 1e-4];
+    s.estimator.target.shape = Shape::Flat;
     s.detector.edge_noise_px = 6.0;
     let fastest = |s: &Scenario| {
         let out = run(s, &Variant { seed: Some(1), ..Variant::default() }, &mut |_| {}).unwrap();

@@ -34,9 +34,9 @@ fn a_file_with_a_mistake_names_the_key() {
     let cases = [
         ("dropout = 0.05", "dropout = 1.5", "detector.dropout"),
         ("yaw_deg = 180.0", "yaw_deg = 180.0\nyaw_dgr = 1.0", "vehicle.yaw_dgr"),
-        ("coast_fuse_rc = false", "coast_fuse_rc = false\nnis_gate_box = -1.0", "estimator.nis_gate_box"),
+        ("[estimator.target]", "[estimator.target]\nshape = \"round\"", "estimator.target.shape"),
         ("max_distance_from_home_m = 2000.0", "max_distance_from_home_m = 0.0", "envelope.max_distance_from_home_m"),
-        ("shape = \"box\"", "shape = \"round\"", "estimator.target.shape"),
+        ("[estimator.target]", "[estimator]\nnis_gate_box = -1.0\n[estimator.target]", "estimator.nis_gate_box"),
     ];
     for (from, to, key) in cases {
         assert!(paper_text().contains(from), "fixture `{from}`");

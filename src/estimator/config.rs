@@ -3,9 +3,15 @@
 //! Owns: `EstimatorConfig` (TOML section `[estimator]`) and its validation. Must never:
 //! read files or hold another module's defaults.
 //!
-//! Defaults are the paper's (DESIGN.md corrects its swapped matrices): R = diag(20, 20, 500,
-//! 1e-4, 1e-4, 1e-4), Q0 = diag(0.08, 0.08, 0.02, 5, 5, 5, 1, 1, 1) × 1e-2 per 50 Hz step,
-//! window N = 150, target side area A = 4.6 m × 1.5 m.
+//! The defaults are the one configuration boxtrack flies and `boxtrack envelope` measures
+//! (docs/envelope.md): the paper's Q0 = diag(0.08, 0.08, 0.02, 5, 5, 5, 1, 1, 1) × 1e-2 per
+//! 50 Hz step in boxtrack's structured form with NIS-matched adaptive Q, the 3-D box target
+//! model (a 4.6 × 1.8 × 1.5 m sedan), the box-area variance from 2 px of edge noise per box,
+//! 2 px² on the box centre, 1 cm on the camera position, the 99 % NIS gate, and prediction
+//! only while no box arrives. Which keys are tuning (a user's file should not set them) and
+//! which the user knows (the target's size, the guard's physical bounds) is
+//! `crate::config::TUNING_KEYS` / `USER_KEYS`. `EstimatorConfig::paper()` is the paper's
+//! whole filter (DESIGN.md corrects its swapped matrices).
 
 use serde::{Deserialize, Serialize};
 
@@ -30,10 +36,10 @@ pub enum AreaMeasurement {
 pub enum AreaNoise {
     /// `r_diag_px[2]` as configured (px⁴), the paper's 500. That is a standard deviation of
     /// ≈ 22 px² — far below what a detector gives on a box of thousands of px².
-    #[default]
     Fixed,
     /// From box-edge pixel noise for the current box: `σ_a² ≈ 2 σ_e² (w² + h²)`, with
-    /// `σ_e = edge_noise_px` (independent noise on each of the four edges).
+    /// `σ_e = edge_noise_px` (independent noise on each of the four edges). The default.
+    #[default]
     EdgeNoise,
 }
 
@@ -78,10 +84,11 @@ pub enum ProcessNoise {
 pub enum Shape {
     /// The paper: a flat rectangle `length × height` facing the camera; the state's point is
     /// the centre of the side the camera sees.
-    #[default]
     Flat,
     /// A box `length × width × height`; the state's point is the target's centre and the
-    /// measurement is the bounding box of the 8 projected corners.
+    /// measurement is the bounding box of the 8 projected corners (the default: a real
+    /// detector's box encloses the near end and the roof, not a flat side).
+    #[default]
     Box,
 }
 
@@ -124,7 +131,7 @@ pub struct TargetConfig {
 
 impl Default for TargetConfig {
     fn default() -> Self {
-        Self { shape: Shape::Flat, length_m: 4.6, width_m: 1.8, height_m: 1.5, heading_min_speed_mps: 0.5, heading_baseline_m: 1.5, heading_std_deg: 0.5, heading_velocity_std_deg: 3.0, heading_std_unknown_deg: 10.0 }
+        Self { shape: Shape::Box, length_m: 4.6, width_m: 1.8, height_m: 1.5, heading_min_speed_mps: 0.5, heading_baseline_m: 1.5, heading_std_deg: 0.5, heading_velocity_std_deg: 3.0, heading_std_unknown_deg: 10.0 }
     }
 }
 
@@ -306,9 +313,10 @@ pub struct EstimatorConfig {
     /// in a blackout would otherwise reject every box that could correct it. 0: never.
     pub reinit_after_rejected: u32,
     /// Fuse the camera position on steps without a box (the paper's "may still fuse r_c").
-    /// On by default (a coasting filter whose features are not tied to r_c can go non-finite
-    /// in a 10-s coast); the scenarios turn it off: see `tracker.rs` (`advance`) for why it
-    /// harms a coasting filter over a 2–3 s blackout.
+    /// Off by default: the unscented mean of `1/x3` through a coasting covariance is biased,
+    /// and fusing it "corrects" the velocity by that bias (see `tracker.rs`, `advance`;
+    /// measured on `occlusions`: 51 of 54 blackouts re-acquired with it, 54 of 54 without).
+    /// A long coast without it is ended by `max_coast_s` and the divergence guard.
     pub coast_fuse_rc: bool,
     pub sigma: SigmaConfig,
     pub adaptive_q: AdaptiveQConfig,
@@ -378,17 +386,17 @@ impl Default for EstimatorConfig {
         Self {
             frame: Frame::Level,
             area_measurement: AreaMeasurement::Area,
-            r_area: AreaNoise::Fixed,
+            r_area: AreaNoise::EdgeNoise,
             edge_noise_px: 2.0,
             box_deroll: true,
-            r_diag: [20.0, 20.0, 500.0, 1e-4, 1e-4, 1e-4],
+            r_diag: [2.0, 2.0, 500.0, 1e-4, 1e-4, 1e-4],
             q0_diag: [0.08e-2, 0.08e-2, 0.02e-2, 5e-2, 5e-2, 5e-2, 1e-2, 1e-2, 1e-2],
             q_reference_dt_s: 0.02,
             process_noise: ProcessNoise::Structured,
             feature_noise_rel: 1e-3,
             vertical_accel_rel: 0.01,
             reinit_after_rejected: 10,
-            coast_fuse_rc: true,
+            coast_fuse_rc: false,
             sigma: SigmaConfig::default(),
             adaptive_q: AdaptiveQConfig::default(),
             target: TargetConfig::default(),
@@ -406,11 +414,14 @@ impl Default for EstimatorConfig {
 }
 
 impl EstimatorConfig {
-    /// The paper's filter exactly: diagonal Q, the paper's windowed adaptive Q, the camera
-    /// position fused on every step, no re-initialisation after rejected boxes (what the
-    /// filterpy golden test replays).
+    /// The paper's filter exactly: its flat target, its fixed R (`diag(20, 20, 500, 1e-4 ×3)`),
+    /// diagonal Q, the paper's windowed adaptive Q, the camera position fused on every step,
+    /// no re-initialisation after rejected boxes (what the filterpy golden test replays).
     pub fn paper() -> Self {
         let mut c = Self::default();
+        c.target.shape = Shape::Flat;
+        c.r_area = AreaNoise::Fixed;
+        c.r_diag = [20.0, 20.0, 500.0, 1e-4, 1e-4, 1e-4];
         c.process_noise = ProcessNoise::Diagonal;
         c.adaptive_q.method = QMethod::Paper;
         c.adaptive_q.floor_rel = 0.01;

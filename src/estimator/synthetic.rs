@@ -77,7 +77,9 @@ impl Default for SyntheticConfig {
         Self {
             steps: 3000,
             dt_s: 0.02,
-            target: TargetConfig::default(),
+            // The paper's flat side, what this stream was written for (the estimator's
+            // default target is the box model: a test of it sets `target` to its own).
+            target: TargetConfig { shape: super::config::Shape::Flat, ..TargetConfig::default() },
             edge_noise_px: 1.0,
             dropout_prob: 0.05,
             outlier_every: 0,
@@ -242,11 +244,12 @@ pub const BENCH_WARMUP_STEPS: usize = 2000;
 /// predict, a full six-row update and an adaptive-Q sample), with tilt so the level
 /// mapping runs.
 pub fn bench_stream(steps: usize, intrinsics: &Intrinsics, mount: &CameraMount) -> Vec<Sample> {
-    let cfg = SyntheticConfig { steps, dropout_prob: 0.0, ..SyntheticConfig::default() };
+    // The target the default estimator is told about (its box model).
+    let cfg = SyntheticConfig { steps, dropout_prob: 0.0, target: super::EstimatorConfig::default().target, ..SyntheticConfig::default() };
     stream(&cfg, intrinsics, mount)
 }
 
-/// The benches' estimator configuration: the paper's defaults, with adaptive Q on or off
+/// The benches' estimator configuration: the defaults, with adaptive Q on or off
 /// and a window of `window_n`.
 pub fn bench_config(adaptive_q: bool, window_n: usize) -> super::EstimatorConfig {
     let mut cfg = super::EstimatorConfig::default();
