@@ -9,9 +9,10 @@
 2. ``fly.py`` (MAVSDK 4.x): arm, take off to the scenario's start height, watch, land;
 3. once airborne, ``boxtrack run --config <out>/run.toml --link udpout:... --detections
    udp:... --tlog <out>/flight.tlog``; ``run.toml`` is ``configs/sitl.toml`` with the
-   scenario's own ``[estimator]``, ``[controller]``, ``[envelope]``, camera and mount tables
-   laid over it (the scenario says what its detector is, and the filter's noise model belongs
-   to the detector) and the command mode;
+   scenario's own ``[estimator]`` (only its target's nominal size: scenarios hold no tuning),
+   ``[controller]``, ``[envelope]``, camera and mount tables laid over it, and the command
+   mode: the estimator and controller are their defaults, the configuration ``boxtrack sim``
+   and ``boxtrack envelope`` run;
 4. once boxtrack reports "engaged", ``boxtrack fake-detector --scenario ... --duration S``;
 5. when the fake detector has played the scenario, fly.py lands (boxtrack sees the pilot's
    mode change and stops), then everything is stopped: each process is in its own process

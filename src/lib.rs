@@ -25,3 +25,4 @@ pub mod replay;
 pub mod runtime;
 pub mod sim;
 pub mod tlog;
+pub mod tuning;

@@ -1,7 +1,8 @@
 """The run configuration demo.py writes: configs/sitl.toml with a scenario's tables over it.
 
 `boxtrack check-config` must accept it for every built-in scenario and both command modes,
-and print back the scenario's estimator and camera, so what SITL flies is what `sim` ran.
+without a tuning warning (the scenarios hold none: SITL flies the defaults, as `sim` does), and
+print back the scenario's target size and camera, so what SITL flies is what `sim` ran.
 """
 
 from __future__ import annotations
@@ -27,11 +28,11 @@ def test_the_generated_config_is_valid_and_carries_the_scenario(scenario, mode, 
     path.write_text(text)
     out = subprocess.run([boxtrack_bin(), "check-config", str(path)], capture_output=True, text=True, timeout=30)
     assert out.returncode == 0, out.stderr
+    assert "warning:" not in out.stderr, out.stderr  # no tuning key: the defaults fly
     effective = tomllib.loads(out.stdout[out.stdout.index("["):])
     assert effective["runtime"]["mode"] == mode
-    for key, value in scn.get("estimator", {}).items():
-        if not isinstance(value, dict):
-            assert effective["estimator"][key] == value, key
+    for key, value in scn.get("estimator", {}).get("target", {}).items():
+        assert effective["estimator"]["target"][key] == value, key
     if "camera" in scn:
         assert effective["camera"]["intrinsics"] == scn["camera"]
     assert effective["link"]["url"] == tomllib.loads(demo.SITL_CONFIG.read_text())["link"]["url"]

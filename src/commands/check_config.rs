@@ -1,6 +1,8 @@
 //! `boxtrack check-config FILE`: validates a `run` configuration and prints the effective
 //! configuration (defaults filled in) as TOML on stdout. A bad file exits 2 with the key and
-//! the reason on stderr. Also reads the signing key file (if configured), since `run` would
+//! the reason on stderr. Every key of the file that overrides a tuning default
+//! (`crate::tuning::TUNING_KEYS`) gets a warning on stderr: the file is valid, but it flies a
+//! configuration that `boxtrack envelope` did not measure. Also reads the signing key file (if configured), since `run` would
 //! fail on it. Must never: open the link or any socket, or print the signing key.
 
 use std::path::PathBuf;
@@ -19,6 +21,11 @@ pub struct Args {
 
 pub fn main(args: Args) -> anyhow::Result<()> {
     let cfg = load(&args.file)?;
+    // `load` has read and parsed it; read again for the keys as written.
+    let text = std::fs::read_to_string(&args.file).with_context(|| format!("cannot read {}", args.file.display()))?;
+    for key in crate::tuning::tuning_overrides(&text) {
+        eprintln!("{}", crate::tuning::warning(&args.file.display().to_string(), &key));
+    }
     cfg.security.load_key().map_err(|e| {
         let e = ConfigError::new("security.signing_key_file", e.to_string());
         anyhow::anyhow!("bad configuration {}: {e}", args.file.display())

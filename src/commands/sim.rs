@@ -100,7 +100,15 @@ struct VariantResult {
 }
 
 pub fn main(args: Args) -> anyhow::Result<()> {
-    let (scenario, _) = Scenario::load(&args.scenario).map_err(anyhow::Error::from)?;
+    let (scenario, source) = Scenario::load(&args.scenario).map_err(anyhow::Error::from)?;
+    if let crate::sim::scenario::Source::File(path) = &source {
+        // The scenario parsed, so it reads; a user's scenario that tunes is measured as asked,
+        // with the same warning `check-config` gives.
+        let text = std::fs::read_to_string(path).unwrap_or_default();
+        for key in crate::tuning::tuning_overrides(&text) {
+            eprintln!("{}", crate::tuning::warning(&path.display().to_string(), &key));
+        }
+    }
     let seeds = match (&args.seeds, args.seed) {
         (Some(s), _) => parse_seeds(s)?,
         (None, Some(s)) => vec![s],
