@@ -14,7 +14,7 @@ use anyhow::Context;
 use serde::Serialize;
 
 use crate::commands::sim::parse_seeds;
-use crate::sim::envelope::{columns, fmt, grid, heat_map, run_grid, summarise, CellResult, Summary};
+use crate::sim::envelope::{columns, fmt, grid_with, heat_map, run_grid, summarise, CellResult, Summary};
 
 /// Arguments of `boxtrack envelope`.
 #[derive(Debug, clap::Args)]
@@ -38,6 +38,11 @@ pub struct Args {
     /// the whole grid then takes about 20 s on 2 cores).
     #[arg(long)]
     pub duration: Option<f64>,
+    /// A candidate tuning to measure: a TOML file with only `[estimator]` and `[controller]`
+    /// tables, laid key by key over every scenario (the defaults elsewhere). For comparing a
+    /// configuration over the whole grid before it becomes the default.
+    #[arg(long)]
+    pub tuning: Option<PathBuf>,
 }
 
 #[derive(Serialize)]
@@ -56,7 +61,14 @@ pub fn main(args: Args) -> anyhow::Result<()> {
     let seeds = parse_seeds(&args.seeds)?;
     let cap_s = args.duration.unwrap_or(f64::INFINITY);
     anyhow::ensure!(cap_s >= 1.0, "--duration: must be at least 1 s, got {cap_s}");
-    let cells = grid(args.filter.as_deref(), cap_s)?;
+    let tuning = match &args.tuning {
+        None => None,
+        Some(p) => {
+            let text = std::fs::read_to_string(p).with_context(|| format!("cannot read {}", p.display()))?;
+            Some(text.parse::<toml::Table>().with_context(|| format!("--tuning {}", p.display()))?)
+        }
+    };
+    let cells = grid_with(args.filter.as_deref(), cap_s, tuning.as_ref())?;
     anyhow::ensure!(!cells.is_empty(), "--filter {:?}: no cell matches", args.filter.as_deref().unwrap_or(""));
     let threads = args.threads.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get())).max(1);
     let bar = indicatif::ProgressBar::with_draw_target(Some((cells.len() * seeds.len()) as u64), indicatif::ProgressDrawTarget::stderr());

@@ -191,9 +191,46 @@ pub struct Cell {
 /// The grid's cells whose name contains `filter` (all with `None`), scenarios cut to
 /// `duration_cap_s`. Conditions that leave a scenario unchanged are its `base` cell.
 pub fn grid(filter: Option<&str>, duration_cap_s: f64) -> Result<Vec<Cell>, crate::sim::scenario::ScenarioError> {
+    grid_with(filter, duration_cap_s, None)
+}
+
+/// Lays `overlay` over a TOML table, key by key (tables merge, other values replace).
+fn merge(into: &mut toml::Table, overlay: &toml::Table) {
+    for (k, v) in overlay {
+        match (into.get_mut(k), v) {
+            (Some(toml::Value::Table(a)), toml::Value::Table(b)) => merge(a, b),
+            _ => {
+                into.insert(k.clone(), v.clone());
+            }
+        }
+    }
+}
+
+/// [`grid`] with a candidate tuning laid over every scenario before its condition is applied:
+/// `tuning` holds only `[estimator]` and `[controller]` tables (merged key by key into the
+/// scenario's), so that a configuration can be measured over the whole envelope before it
+/// becomes the default.
+pub fn grid_with(filter: Option<&str>, duration_cap_s: f64, tuning: Option<&toml::Table>) -> Result<Vec<Cell>, crate::sim::scenario::ScenarioError> {
+    use crate::sim::scenario::{ScenarioError, BUILTIN};
+    if let Some(t) = tuning {
+        if let Some(k) = t.keys().find(|k| *k != "estimator" && *k != "controller") {
+            let source = crate::config::ConfigError::new(k.clone(), "a tuning file holds only [estimator] and [controller]");
+            return Err(ScenarioError::Config { what: "--tuning".into(), source });
+        }
+    }
     let mut cells = Vec::new();
     for name in SCENARIOS {
-        let (mut base, _) = Scenario::load(name)?;
+        let (mut base, _) = match tuning {
+            None => Scenario::load(name)?,
+            Some(t) => {
+                let text = BUILTIN.iter().find(|(n, _)| n == name).map(|(_, text)| *text).expect("a built-in");
+                let config = |source| ScenarioError::Config { what: format!("`{name}` with --tuning"), source };
+                let mut doc: toml::Table = text.parse().map_err(|e: toml::de::Error| config(crate::config::ConfigError::new(*name, e.to_string())))?;
+                merge(&mut doc, t);
+                let merged = toml::to_string(&doc).expect("a table prints");
+                (Scenario::parse(&merged, name).map_err(config)?, crate::sim::scenario::Source::Builtin(name))
+            }
+        };
         base.duration_s = base.duration_s.min(duration_cap_s);
         for cond in conditions() {
             let (scenario, latency_s) = cond.apply(&base);
