@@ -337,14 +337,14 @@ class Flight:
         return json.loads(line) if line else {}
 
 
-def fly_scenario(f: Flight, duration_s: float, land_after_s: float = 4.0) -> dict:
+def fly_scenario(f: Flight, duration_s: float, land_after_s: float = 4.0, detector_args: tuple = ()) -> dict:
     """Take off, engage, play `duration_s` of the scenario, land `land_after_s` after it
     (about: fly.py's watch starts at take-off), stop everything but the mock; the metrics."""
     f.start_mock()
     # fly.py watches for the scenario plus the start-up of boxtrack and the detector (~1.5 s).
     f.start_fly(watch_s=duration_s + 1.5 + land_after_s)
     f.start_boxtrack()
-    f.start_detector(duration_s)
+    f.start_detector(duration_s, *detector_args)
     f.detector.wait_exit(duration_s + 30.0)
     rc = f.fly.wait_exit(60.0)
     f.boxtrack.stop()
@@ -362,6 +362,8 @@ def main(argv=None) -> int:
     p.add_argument("--duration", type=float, default=60.0, help="scenario seconds to fly")
     p.add_argument("--out", help="directory for logs, tlog and truth (default: a new temp dir)")
     p.add_argument("--boxtrack", help="boxtrack binary (default $BOXTRACK_BIN or target/release/boxtrack)")
+    p.add_argument("--pose-lag-ms", type=float,
+                   help="the fake detector's capture-to-send latency (its default 40 ms; docs/sitl.md)")
     a = p.parse_args(argv)
     out = Path(a.out) if a.out else Path(tempfile.mkdtemp(prefix="boxtrack-demo-"))
     # SIGTERM as SIGINT, so the finally below runs.
@@ -369,7 +371,8 @@ def main(argv=None) -> int:
     t = time.monotonic()
     f = Flight(out, a.autopilot, a.scenario, a.mode, a.boxtrack)
     try:
-        summary = fly_scenario(f, a.duration)
+        extra = ("--pose-lag-ms", f"{a.pose_lag_ms:g}") if a.pose_lag_ms is not None else ()
+        summary = fly_scenario(f, a.duration, detector_args=extra)
     except (RuntimeError, KeyboardInterrupt) as e:
         print(f"demo.py: FAILED: {e}\nlogs in {out}", file=sys.stderr)
         return 1
