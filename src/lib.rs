@@ -26,3 +26,4 @@ pub mod runtime;
 pub mod sim;
 pub mod small_list;
 pub mod tlog;
+pub mod tuning;
