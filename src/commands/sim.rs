@@ -60,6 +60,13 @@ pub struct Args {
     /// Run adaptive vs constant Q, level vs camera frame, side by side on the same seed(s).
     #[arg(long)]
     pub compare: bool,
+    /// Detection latency (ms): each frame reaches the flight core this long after its
+    /// capture, stamped with its capture time (as in `run`; SITL's fake detector: 40 ms).
+    #[arg(long, default_value_t = 0.0)]
+    pub latency_ms: f64,
+    /// Run only the first this many seconds of the scenario.
+    #[arg(long)]
+    pub duration: Option<f64>,
 }
 
 #[derive(Debug, Clone, Copy, clap::ValueEnum)]
@@ -100,7 +107,11 @@ struct VariantResult {
 }
 
 pub fn main(args: Args) -> anyhow::Result<()> {
-    let (scenario, source) = Scenario::load(&args.scenario).map_err(anyhow::Error::from)?;
+    let (mut scenario, source) = Scenario::load(&args.scenario).map_err(anyhow::Error::from)?;
+    if let Some(d) = args.duration {
+        anyhow::ensure!(d.is_finite() && d > 0.0, "--duration: must be a positive number of seconds, got {d}");
+        scenario.duration_s = scenario.duration_s.min(d);
+    }
     if let crate::sim::scenario::Source::File(path) = &source {
         // The scenario parsed, so it reads; a user's scenario that tunes is measured as asked,
         // with the same warning `check-config` gives.
@@ -128,7 +139,7 @@ pub fn main(args: Args) -> anyhow::Result<()> {
             ShapeArg::Box => Shape::Box,
         }),
         reverse_angle_law: false,
-        latency_s: 0.0,
+        latency_s: args.latency_ms * 1e-3,
     };
     let variants: Vec<Variant> = if args.compare {
         [(false, Frame::Level), (true, Frame::Level), (false, Frame::Camera), (true, Frame::Camera)]
