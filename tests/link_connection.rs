@@ -311,3 +311,117 @@ async fn tcpout_send_to_a_peer_that_never_reads_times_out() {
     assert_eq!(got.len(), sent.len() + written);
     assert!(got[..sent.len()] == sent[..], "the stream differs from the frames sent");
 }
+
+/// `Link::close` puts both halves down (sends fail at once, transiently; receives never
+/// complete), and a reconnect through `connector()` resumes on a fresh TCP connection with
+/// the autopilot still identified, our sequence counter and every counter kept.
+#[tokio::test]
+async fn a_closed_tcp_link_is_reopened_whole() {
+    use boxtrack::link::connection::Link;
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let cfg = url(format!("tcpout:{}", listener.local_addr().unwrap()));
+    let (ap, security) = (autopilot(None), SecurityConfig::default());
+    let (link, accepted) = tokio::join!(Link::open(&cfg, &ap, &security, 3.0), listener.accept());
+    let mut link = link.unwrap();
+    let (mut server, _) = accepted.unwrap();
+    server.write_all(&frame_from(4, 1, 0, &autopilot_heartbeat())).await.unwrap();
+    // Half a frame, then the server goes away: the half must not prefix the next stream.
+    let half = frame_from(4, 1, 1, &text("torn by the hangup"));
+    server.write_all(&half[..half.len() / 2]).await.unwrap();
+    assert!(matches!(recv(&mut link.rx).await.msg, MavMessage::HEARTBEAT(_)));
+    drop(server);
+    assert!(matches!(timeout(T, link.rx.recv()).await.unwrap(), Err(LinkError::Closed)));
+
+    link.close();
+    assert!(link.is_down());
+    let e = timeout(T, link.tx.send(&messages::heartbeat())).await.unwrap().unwrap_err();
+    assert!(matches!(e, LinkError::Down) && e.is_transient(), "{e:?}");
+    assert!(timeout(Duration::from_millis(50), link.rx.recv()).await.is_err(), "a down link never yields");
+
+    let (t, accepted) = tokio::join!(link.connector().connect(), listener.accept());
+    link.resume(t.unwrap());
+    let (mut server, _) = accepted.unwrap();
+    assert!(!link.is_down());
+    assert_eq!(link.rx.autopilot_system_id(), Some(4), "the identified autopilot survives");
+    server.write_all(&frame_from(4, 1, 2, &text("after the reopen"))).await.unwrap();
+    let MavMessage::STATUSTEXT(s) = recv(&mut link.rx).await.msg else { panic!("not a statustext") };
+    assert_eq!(s.text.to_str().unwrap(), "after the reopen");
+    let sent = timeout(T, link.tx.send(&messages::heartbeat())).await.unwrap().unwrap();
+    assert_eq!(sent.frame.sequence(), 0, "a send refused while down takes no sequence number");
+    let mut buf = vec![0u8; sent.frame.bytes().len()];
+    timeout(T, server.read_exact(&mut buf)).await.unwrap().unwrap();
+    assert_eq!(buf, sent.frame.bytes());
+    let (rx, tx) = (link.rx.counters(), link.tx.counters());
+    assert_eq!((rx.closes, rx.reopens, tx.down), (1, 1, 1));
+    assert_eq!(rx.parser.garbage_bytes, (half.len() / 2) as u64, "the torn half is thrown away, counted");
+}
+
+/// udpin: replies are locked to the autopilot's address. A spoofer at another port, same
+/// system id, valid unsigned frames, cannot move them nor get a frame accepted; after the
+/// real autopilot's silence (`peer_silence`) the address may move, and that is said.
+#[tokio::test]
+async fn udpin_locks_replies_to_the_autopilot_address() {
+    use boxtrack::link::connection::{Link, LinkNotice};
+    use boxtrack::link::inbound::Rejection;
+    let cfg = url("udpin:127.0.0.1:0".into());
+    let mut link = Link::open(&cfg, &autopilot(None), &SecurityConfig::default(), 0.3).await.unwrap();
+    let addr = link.rx.local_addr().unwrap();
+    let real = UdpSocket::bind("127.0.0.1:0").await.unwrap();
+    let spoof = UdpSocket::bind("127.0.0.1:0").await.unwrap();
+    real.send_to(&frame_from(1, 1, 0, &autopilot_heartbeat()), addr).await.unwrap();
+    assert!(recv(&mut link.rx).await.from_autopilot);
+    assert_eq!(link.rx.take_notice(), Some(LinkNotice::PeerLocked(real.local_addr().unwrap())));
+
+    for seq in 0..5 {
+        spoof.send_to(&frame_from(1, 1, seq, &autopilot_heartbeat()), addr).await.unwrap();
+        let v = timeout(T, link.rx.recv_verdict()).await.unwrap().unwrap();
+        assert_eq!(v.outcome.unwrap_err(), Rejection::OtherAddress(spoof.local_addr().unwrap()));
+        // The real autopilot keeps talking: its address stays locked.
+        real.send_to(&frame_from(1, 1, seq + 1, &text("real")), addr).await.unwrap();
+        assert!(matches!(recv(&mut link.rx).await.msg, MavMessage::STATUSTEXT(_)));
+    }
+    // Said once for this address (not per frame), counted per frame.
+    assert!(matches!(link.rx.take_notice(), Some(LinkNotice::OtherAddress { dropped: 1, .. })));
+    assert_eq!(link.rx.take_notice(), None);
+    assert_eq!(link.rx.counters().other_address, 5);
+    timeout(T, link.tx.send(&messages::heartbeat())).await.unwrap().unwrap();
+    let _ = recv_datagram(&real).await; // the reply went to the real autopilot
+    let mut buf = [0u8; 512];
+    assert!(timeout(Duration::from_millis(50), spoof.recv_from(&mut buf)).await.is_err(), "nothing to the spoofer");
+
+    // The old address falls silent past peer_silence (0.3 s): a new one is accepted, and said.
+    tokio::time::sleep(Duration::from_millis(400)).await; // the silence under test
+    spoof.send_to(&frame_from(1, 1, 9, &autopilot_heartbeat()), addr).await.unwrap();
+    assert!(recv(&mut link.rx).await.from_autopilot);
+    assert!(matches!(link.rx.take_notice(), Some(LinkNotice::PeerMoved { signed: false, .. })));
+    assert_eq!(link.rx.counters().peer_moves, 1);
+    timeout(T, link.tx.send(&messages::heartbeat())).await.unwrap().unwrap();
+    let _ = recv_datagram(&spoof).await;
+}
+
+/// udpin with a key: a verified signed frame from the autopilot moves the address at once.
+#[tokio::test]
+async fn udpin_a_signed_autopilot_frame_moves_the_address_at_once() {
+    use boxtrack::link::connection::{Link, LinkNotice};
+    let key = [3u8; 32];
+    let dir = std::env::temp_dir().join(format!("boxtrack-lock-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let key_file = dir.join("key");
+    std::fs::write(&key_file, key).unwrap();
+    let security = SecurityConfig { signing_key_file: Some(key_file), ..Default::default() };
+    let cfg = url("udpin:127.0.0.1:0".into());
+    let mut link = Link::open(&cfg, &autopilot(Some(1)), &security, 30.0).await.unwrap();
+    let addr = link.rx.local_addr().unwrap();
+    let (a, b) = (UdpSocket::bind("127.0.0.1:0").await.unwrap(), UdpSocket::bind("127.0.0.1:0").await.unwrap());
+    a.send_to(&frame_from(1, 1, 0, &autopilot_heartbeat()), addr).await.unwrap();
+    recv(&mut link.rx).await;
+    let signer = SigningData::from_config(SigningConfig::new(key, 0, true, false));
+    let mut raw = MAVLinkV2MessageRaw::new();
+    raw.serialize_message_for_signing(MavHeader { system_id: 1, component_id: 1, sequence: 1 }, &autopilot_heartbeat());
+    signer.sign_message(&mut raw);
+    b.send_to(raw.raw_bytes(), addr).await.unwrap();
+    recv(&mut link.rx).await;
+    let _ = link.rx.take_notice();
+    assert!(matches!(link.rx.take_notice(), Some(LinkNotice::PeerMoved { signed: true, .. })));
+}

@@ -6,9 +6,10 @@
 //! and policy are counted by `frame::FrameParser` and `inbound::InboundFilter`).
 //!
 //! # URLs (as rust-mavlink spells them)
-//! - `udpin:HOST:PORT`: bind `HOST:PORT`, reply to the last peer a valid frame came from
-//!   (PX4 SITL offboard: `udpin:0.0.0.0:14540`). Until a frame arrives there is no peer:
-//!   `send` returns `LinkError::NoPeerYet` (transient, `is_transient()`).
+//! - `udpin:HOST:PORT`: bind `HOST:PORT`, reply to the autopilot's address (PX4 SITL
+//!   offboard: `udpin:0.0.0.0:14540`). Until the autopilot is heard there is no peer: `send`
+//!   returns `LinkError::NoPeerYet` (transient, `is_transient()`). See "The udpin address
+//!   lock".
 //! - `udpout:HOST:PORT`: send to `HOST:PORT` from an ephemeral port (bound on 127.0.0.1 for a
 //!   loopback destination, else on the unspecified address); receive on that port.
 //! - `tcpout:HOST:PORT`: connect to a TCP server (ArduPilot SITL: `tcpout:127.0.0.1:5760`).
@@ -21,9 +22,36 @@
 //! frame is dropped, the loop goes on). If the frame was torn (some but not all of its bytes
 //! written on a byte stream), the stream would carry half a frame in front of the next one,
 //! so the write side is closed there and then (for TCP, a FIN after the torn bytes); every
-//! later send returns `LinkError::WriteClosed`, which is not transient: the run ends and
-//! whoever restarts it reconnects. A write half cannot be reconnected alone here (`LinkRx`
-//! owns the read half of the same socket). Datagrams are never torn.
+//! later send returns `LinkError::WriteClosed`, which is not transient: the driver closes the
+//! whole link and reconnects (`Link`, below). Datagrams are never torn.
+//!
+//! # Reopening (`Link`)
+//! `Link` owns both halves and knows how to open the transport again. `close()` puts both
+//! halves *down*: `LinkRx::recv*` then never completes and `LinkTx::send` fails at once with
+//! `LinkError::Down` (transient). `connector()` gives an owned, `'static` future factory
+//! (`Connector::connect`) that opens a fresh transport without borrowing the link, so the
+//! driver can poll it in its select loop; `resume(transport)` installs it. What survives a
+//! reopen: the identified autopilot (the inbound filter), the udpin address lock, the
+//! signing state, the sequence counter and every counter. A partial frame left in the
+//! parser is thrown away (counted as garbage), since the new stream does not continue it.
+//!
+//! # The udpin address lock
+//! On `udpin` anyone on the network can send to our port. The first frame from the
+//! autopilot component of the autopilot's system fixes the peer (address and port); from
+//! then on frames from any other address are dropped (`RxCounters::other_address`,
+//! `Rejection::OtherAddress`), whatever system they claim, and replies keep going to the
+//! locked peer. The peer moves to a new address only on a frame from the autopilot
+//! component that is signed and verified with our key, or after `peer_silence` (the
+//! runtime's `link_timeout_s`) without an accepted frame from the locked peer
+//! (`RxCounters::peer_moves`). Every lock, move and first rejection of an address is a
+//! `LinkNotice` (`LinkRx::take_notice`) the driver says to the GCS. A camera of the vehicle
+//! sending from its own address is dropped too: on udpin everything must come through the
+//! autopilot's address (a router does that).
+//!
+//! # Socket buffers
+//! UDP sockets ask for a 1 MiB receive buffer (`UDP_RCVBUF_BYTES`; Linux caps it at
+//! `net.core.rmem_max`): a burst of foreign traffic then overflows later, and the
+//! autopilot's own frames are not lost from a full queue while the loop handles others.
 //!
 //! # Why not `mavlink::connect_async`
 //! The crate's connections retry every parse error inside `recv` (UDP, serial), so garbage
@@ -36,10 +64,12 @@
 //! - `LinkConfig` (the `[link]` section: URL, telemetry rate, write timeout; serde, `Validate`),
 //!   `LinkAddress::parse(url)`
 //! - `open(&LinkConfig, &AutopilotConfig, &SecurityConfig) -> Result<(LinkRx, LinkTx), LinkError>`
+//! - `Link::open(.., peer_silence_s)`, `Link::{close, is_down, connector, resume}`,
+//!   `Connector::connect() -> Result<Transport, LinkError>` (module doc, "Reopening")
 //! - `LinkRx::recv(&mut self) -> Result<Received, LinkError>`: the next accepted frame,
 //!   decoded, with its exact bytes and receipt time. **Cancel-safe** (its only await is the
 //!   transport read; use it in `tokio::select!`). `counters() -> RxCounters`,
-//!   `autopilot_system_id()`. `recv_verdict()`: every CRC-valid frame with the policy's
+//!   `autopilot_system_id()`, `take_notice()`. `recv_verdict()`: every CRC-valid frame with the policy's
 //!   verdict (`Verdict { t_unix_us, frame, outcome: Result<Accepted, Rejection> }`), to
 //!   record rejected frames too.
 //! - `LinkTx::send(&mut self, &MavMessage) -> Result<SentFrame, LinkError>`: the exact bytes
@@ -50,6 +80,7 @@
 use std::net::{IpAddr, Ipv4Addr, Ipv6Addr, SocketAddr};
 use std::sync::atomic::{AtomicU16, Ordering};
 use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
 
 use mavlink::dialects::ardupilotmega::MavMessage;
 use mavlink::{MAVLinkV2MessageRaw, MavHeader, SigningConfig, SigningData};
@@ -94,11 +125,24 @@ pub struct LinkConfig {
     /// Longest a send may take (s) before it fails with `LinkError::WriteTimeout` (module doc,
     /// "Write timeout"). In [0.001, 10]. Default 0.05.
     pub write_timeout_s: f64,
+    /// After the transport fails (a serial hangup, a TCP close or torn write), the first
+    /// reopen is tried this long after (s); each failure doubles the wait up to
+    /// `reconnect_max_s`. In [0.01, 10]. Default 0.1.
+    pub reconnect_min_s: f64,
+    /// The longest wait between reopen attempts (s); attempts go on at this interval for as
+    /// long as the link stays down. In [`reconnect_min_s`, 60]. Default 2.
+    pub reconnect_max_s: f64,
 }
 
 impl Default for LinkConfig {
     fn default() -> Self {
-        Self { url: "udpin:0.0.0.0:14540".into(), telemetry_rate_hz: 50.0, write_timeout_s: 0.05 }
+        Self {
+            url: "udpin:0.0.0.0:14540".into(),
+            telemetry_rate_hz: 50.0,
+            write_timeout_s: 0.05,
+            reconnect_min_s: 0.1,
+            reconnect_max_s: 2.0,
+        }
     }
 }
 
@@ -106,7 +150,18 @@ impl Validate for LinkConfig {
     fn validate(&self, key: &str) -> Result<(), ConfigError> {
         LinkAddress::parse(&self.url).map_err(|reason| ConfigError::new(ConfigError::key(key, "url"), reason))?;
         ConfigError::in_range(key, "telemetry_rate_hz", self.telemetry_rate_hz, 0.0, 1000.0)?;
-        ConfigError::in_range(key, "write_timeout_s", self.write_timeout_s, 0.001, 10.0)
+        ConfigError::in_range(key, "write_timeout_s", self.write_timeout_s, 0.001, 10.0)?;
+        ConfigError::in_range(key, "reconnect_min_s", self.reconnect_min_s, 0.01, 10.0)?;
+        ConfigError::in_range(key, "reconnect_max_s", self.reconnect_max_s, self.reconnect_min_s, 60.0)
+    }
+}
+
+impl LinkConfig {
+    /// The wait before reopen attempt `attempt` (0 = the first): `reconnect_min_s` doubled
+    /// per failed attempt, at most `reconnect_max_s`.
+    pub fn reconnect_delay(&self, attempt: u32) -> Duration {
+        let s = self.reconnect_min_s * 2f64.powi(attempt.min(30) as i32);
+        Duration::from_secs_f64(s.min(self.reconnect_max_s).max(0.0))
     }
 }
 
@@ -173,13 +228,16 @@ pub enum LinkError {
     WriteTimeout { timeout_s: f64, written: usize, len: usize },
     #[error("the link's write side was closed after a write timed out mid-frame (the stream would carry a torn frame); reconnect")]
     WriteClosed,
+    /// The link is closed and being reopened (`Link::close`); nothing is sent meanwhile.
+    #[error("the link is down (reopening)")]
+    Down,
 }
 
 impl LinkError {
     /// Errors after which the link is still usable (retry later).
     pub fn is_transient(&self) -> bool {
         match self {
-            LinkError::NoPeerYet | LinkError::WriteTimeout { .. } => true,
+            LinkError::NoPeerYet | LinkError::WriteTimeout { .. } | LinkError::Down => true,
             LinkError::Io(e) => matches!(
                 e.kind(),
                 std::io::ErrorKind::ConnectionRefused | std::io::ErrorKind::ConnectionReset | std::io::ErrorKind::WouldBlock
@@ -225,7 +283,18 @@ pub struct RxCounters {
     pub bytes: u64,
     pub datagrams: u64,
     pub parser: ParserStats,
+    /// The inbound filter's verdicts (`accepted` includes the frames the udpin address lock
+    /// then dropped, `other_address`).
     pub inbound: InboundCounters,
+    /// udpin: frames the filter accepted but that came from another address than the locked
+    /// autopilot's (dropped).
+    pub other_address: u64,
+    /// udpin: times the locked peer moved to a new address (signed, or after silence).
+    pub peer_moves: u64,
+    /// Times the link was closed for reopening (`Link::close`).
+    pub closes: u64,
+    /// Successful reopens (`Link::resume`).
+    pub reopens: u64,
 }
 
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
@@ -237,14 +306,60 @@ pub struct TxCounters {
     pub errors: u64,
     /// Sends that ran out of `write_timeout_s`.
     pub timeouts: u64,
+    /// Sends refused because the link was down (`LinkError::Down`; not in `errors`).
+    pub down: u64,
 }
 
 /// State both halves see: the autopilot's id and, for udpin, where to reply.
 struct Shared {
     /// Autopilot system id, or `NO_AUTOPILOT`.
     autopilot: AtomicU16,
+    /// udpin: the locked peer (module doc, "The udpin address lock"). Only `LinkRx` writes it.
     peer: Mutex<Option<SocketAddr>>,
 }
+
+/// Something about the link the GCS should hear (`LinkRx::take_notice`).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum LinkNotice {
+    /// udpin: replies go to this address from now on.
+    PeerLocked(SocketAddr),
+    /// udpin: the autopilot moved; `signed`: on a verified signed frame, else after the old
+    /// address was silent for `silent_ms`.
+    PeerMoved { from: SocketAddr, to: SocketAddr, signed: bool, silent_ms: u64 },
+    /// udpin: frames from this address are dropped (said for the first one of an address,
+    /// and again at most every `OTHER_ADDRESS_NOTICE_S`).
+    OtherAddress { from: SocketAddr, dropped: u64 },
+}
+
+impl std::fmt::Display for LinkNotice {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            LinkNotice::PeerLocked(a) => write!(f, "boxtrack: link locked to autopilot at {a}"),
+            LinkNotice::PeerMoved { from, to, signed: true, .. } => {
+                write!(f, "boxtrack: autopilot moved {from} -> {to} (signed)")
+            }
+            LinkNotice::PeerMoved { from, to, silent_ms, .. } => {
+                write!(f, "boxtrack: autopilot moved {from} -> {to} ({:.1} s silent)", *silent_ms as f64 / 1000.0)
+            }
+            LinkNotice::OtherAddress { from, dropped } => {
+                write!(f, "boxtrack: frames from {from} dropped (not the autopilot's address; {dropped} so far)")
+            }
+        }
+    }
+}
+
+impl LinkNotice {
+    pub fn is_warning(&self) -> bool {
+        !matches!(self, LinkNotice::PeerLocked(_))
+    }
+}
+
+/// The "frames from another address" notice is repeated at most this often (s).
+pub const OTHER_ADDRESS_NOTICE_S: f64 = 10.0;
+/// Notices kept until the driver takes them (older ones are dropped).
+const NOTICE_QUEUE: usize = 8;
+/// The receive buffer asked for UDP link sockets (module doc, "Socket buffers").
+pub const UDP_RCVBUF_BYTES: usize = 1 << 20;
 
 const NO_AUTOPILOT: u16 = u16::MAX;
 
@@ -266,6 +381,8 @@ type BoxWrite = Box<dyn AsyncWrite + Send + Unpin>;
 enum RxTransport {
     Udp { socket: Arc<UdpSocket>, track_peer: bool },
     Stream(BoxRead),
+    /// `Link::close`d: `recv*` never completes.
+    Down,
 }
 
 enum TxTransport {
@@ -274,6 +391,38 @@ enum TxTransport {
     Stream(BoxWrite),
     /// Closed after a torn write; every send fails with `LinkError::WriteClosed`.
     Closed,
+    /// `Link::close`d: every send fails with `LinkError::Down`.
+    Down,
+}
+
+/// Both halves of a freshly opened transport (`Connector::connect`), for `Link::resume`.
+pub struct Transport {
+    rx: RxTransport,
+    tx: TxTransport,
+}
+
+/// How to open the link's transport again: owned, so the future it returns borrows nothing.
+#[derive(Debug, Clone)]
+pub struct Connector {
+    addr: LinkAddress,
+    url: String,
+}
+
+impl Connector {
+    /// Opens a fresh transport (not bounded in time here: the caller bounds it).
+    pub async fn connect(self) -> Result<Transport, LinkError> {
+        let (rx, tx) = open_transport(&self.addr, &self.url).await?;
+        Ok(Transport { rx, tx })
+    }
+}
+
+/// udpin: the peer lock's receive side.
+struct PeerLock {
+    /// When the locked peer last sent an accepted frame.
+    heard: Option<Instant>,
+    silence: Duration,
+    /// The address last announced as dropped, and when.
+    announced: Option<(SocketAddr, Instant)>,
 }
 
 pub struct LinkRx {
@@ -284,6 +433,10 @@ pub struct LinkRx {
     buf: Vec<u8>,
     last_src: Option<SocketAddr>,
     counters: RxCounters,
+    lock: PeerLock,
+    /// Verified signatures are possible (a key is loaded).
+    can_verify: bool,
+    notices: std::collections::VecDeque<LinkNotice>,
 }
 
 pub struct LinkTx {
@@ -328,16 +481,30 @@ fn send_from(dest: &SocketAddr) -> SocketAddr {
     SocketAddr::new(ip, 0)
 }
 
+/// A UDP socket bound to `at`, non-blocking, with a `UDP_RCVBUF_BYTES` receive buffer
+/// (best effort: the kernel may cap it).
+fn bind_udp(at: SocketAddr) -> std::io::Result<UdpSocket> {
+    use socket2::{Domain, Protocol, Socket, Type};
+    let socket = Socket::new(Domain::for_address(at), Type::DGRAM, Some(Protocol::UDP))?;
+    if let Err(e) = socket.set_recv_buffer_size(UDP_RCVBUF_BYTES) {
+        tracing::debug!("SO_RCVBUF {UDP_RCVBUF_BYTES}: {e}");
+    }
+    socket.set_nonblocking(true)?;
+    socket.bind(&at.into())?;
+    UdpSocket::from_std(socket.into())
+}
+
 async fn open_transport(addr: &LinkAddress, url: &str) -> Result<(RxTransport, TxTransport), LinkError> {
     let open_err = |source| LinkError::Open { url: url.to_owned(), source };
     Ok(match addr {
         LinkAddress::UdpIn { host, port } => {
-            let socket = Arc::new(UdpSocket::bind((host.as_str(), *port)).await.map_err(open_err)?);
+            let ip: IpAddr = host.parse().map_err(|_| LinkError::Url(format!("{url:?}: udpin needs an IP address")))?;
+            let socket = Arc::new(bind_udp(SocketAddr::new(ip, *port)).map_err(open_err)?);
             (RxTransport::Udp { socket: socket.clone(), track_peer: true }, TxTransport::UdpIn(socket))
         }
         LinkAddress::UdpOut { host, port } => {
             let dest = resolve(host, *port, url).await?;
-            let socket = Arc::new(UdpSocket::bind(send_from(&dest)).await.map_err(open_err)?);
+            let socket = Arc::new(bind_udp(send_from(&dest)).map_err(open_err)?);
             (RxTransport::Udp { socket: socket.clone(), track_peer: false }, TxTransport::UdpOut { socket, dest })
         }
         LinkAddress::TcpOut { host, port } => {
@@ -362,47 +529,116 @@ async fn open_transport(addr: &LinkAddress, url: &str) -> Result<(RxTransport, T
 }
 
 /// Opens the link: the transport of `link`, the inbound policy of `autopilot` and
-/// `security` (loads the signing key).
+/// `security` (loads the signing key). The udpin peer moves after 3 s of silence (the
+/// runtime's default `link_timeout_s`); `Link::open` takes it.
 pub async fn open(
     link: &LinkConfig,
     autopilot: &AutopilotConfig,
     security: &SecurityConfig,
 ) -> Result<(LinkRx, LinkTx), LinkError> {
-    let addr = LinkAddress::parse(&link.url).map_err(LinkError::Url)?;
-    let signing = security.load_key()?.map(|key| {
-        let config = SigningConfig::new(key, security.link_id, true, !security.require_signed);
-        Arc::new(SigningData::from_config(config))
-    });
-    let (rx_t, tx_t) = open_transport(&addr, &link.url).await?;
-    let shared = Arc::new(Shared {
-        autopilot: AtomicU16::new(autopilot.system().map_or(NO_AUTOPILOT, u16::from)),
-        peer: Mutex::new(None),
-    });
-    let policy = InboundPolicy {
-        autopilot_system_id: autopilot.system(),
-        autopilot_component_id: autopilot.component_id,
-        require_signed: security.require_signed,
-    };
-    let rx = LinkRx {
-        transport: rx_t,
-        parser: FrameParser::new(),
-        filter: InboundFilter::new(policy, signing.clone()),
-        shared: shared.clone(),
-        buf: vec![0u8; 65_536],
-        last_src: None,
-        counters: RxCounters::default(),
-    };
-    let tx = LinkTx {
-        transport: tx_t,
-        shared,
-        signing,
-        configured_system: autopilot.system(),
-        autopilot_component: autopilot.component_id,
-        seq: 0,
-        write_timeout: std::time::Duration::from_secs_f64(link.write_timeout_s.clamp(0.001, 10.0)),
-        counters: TxCounters::default(),
-    };
-    Ok((rx, tx))
+    Ok(Link::open(link, autopilot, security, 3.0).await?.split())
+}
+
+/// Both halves of the link and the means to reopen it (module doc, "Reopening").
+pub struct Link {
+    pub rx: LinkRx,
+    pub tx: LinkTx,
+    connector: Connector,
+}
+
+impl Link {
+    /// Opens the link (see `open`); on udpin the locked peer may move after `peer_silence_s`
+    /// without a frame from it.
+    pub async fn open(
+        link: &LinkConfig,
+        autopilot: &AutopilotConfig,
+        security: &SecurityConfig,
+        peer_silence_s: f64,
+    ) -> Result<Link, LinkError> {
+        let addr = LinkAddress::parse(&link.url).map_err(LinkError::Url)?;
+        let signing = security.load_key()?.map(|key| {
+            let config = SigningConfig::new(key, security.link_id, true, !security.require_signed);
+            Arc::new(SigningData::from_config(config))
+        });
+        let connector = Connector { addr, url: link.url.clone() };
+        let Transport { rx: rx_t, tx: tx_t } = connector.clone().connect().await?;
+        let shared = Arc::new(Shared {
+            autopilot: AtomicU16::new(autopilot.system().map_or(NO_AUTOPILOT, u16::from)),
+            peer: Mutex::new(None),
+        });
+        let policy = InboundPolicy {
+            autopilot_system_id: autopilot.system(),
+            autopilot_component_id: autopilot.component_id,
+            require_signed: security.require_signed,
+        };
+        let rx = LinkRx {
+            transport: rx_t,
+            parser: FrameParser::new(),
+            filter: InboundFilter::new(policy, signing.clone()),
+            shared: shared.clone(),
+            buf: vec![0u8; 65_536],
+            last_src: None,
+            counters: RxCounters::default(),
+            lock: PeerLock {
+                heard: None,
+                silence: Duration::from_secs_f64(peer_silence_s.clamp(0.0, 3600.0)),
+                announced: None,
+            },
+            can_verify: signing.is_some(),
+            notices: Default::default(),
+        };
+        let tx = LinkTx {
+            transport: tx_t,
+            shared,
+            signing,
+            configured_system: autopilot.system(),
+            autopilot_component: autopilot.component_id,
+            seq: 0,
+            write_timeout: Duration::from_secs_f64(link.write_timeout_s.clamp(0.001, 10.0)),
+            counters: TxCounters::default(),
+        };
+        Ok(Link { rx, tx, connector })
+    }
+
+    pub fn split(self) -> (LinkRx, LinkTx) {
+        (self.rx, self.tx)
+    }
+
+    /// Whether the link is closed for reopening.
+    pub fn is_down(&self) -> bool {
+        matches!(self.rx.transport, RxTransport::Down)
+    }
+
+    /// Closes both halves (the sockets or the device are dropped here); until `resume`,
+    /// receives never complete and sends fail with `LinkError::Down`.
+    pub fn close(&mut self) {
+        if self.is_down() {
+            return;
+        }
+        self.rx.transport = RxTransport::Down;
+        self.rx.parser.reset();
+        self.rx.last_src = None;
+        self.rx.counters.closes += 1;
+        self.tx.transport = TxTransport::Down;
+    }
+
+    /// Opens the transport again: `connector().connect()` (owned, so it can be polled
+    /// while the link is borrowed elsewhere), then `resume`.
+    pub fn connector(&self) -> Connector {
+        self.connector.clone()
+    }
+
+    /// Installs a freshly opened transport.
+    pub fn resume(&mut self, t: Transport) {
+        self.rx.transport = t.rx;
+        self.rx.parser.reset();
+        self.rx.counters.reopens += 1;
+        self.tx.transport = t.tx;
+    }
+
+    pub fn url(&self) -> &str {
+        &self.connector.url
+    }
 }
 
 impl LinkRx {
@@ -414,12 +650,67 @@ impl LinkRx {
         self.filter.autopilot_system_id()
     }
 
+    /// The oldest notice not yet taken (module doc, "The udpin address lock").
+    pub fn take_notice(&mut self) -> Option<LinkNotice> {
+        self.notices.pop_front()
+    }
+
+    fn notice(&mut self, n: LinkNotice) {
+        if self.notices.len() >= NOTICE_QUEUE {
+            self.notices.pop_front();
+        }
+        self.notices.push_back(n);
+    }
+
     /// The local address (UDP transports).
     pub fn local_addr(&self) -> Option<SocketAddr> {
         match &self.transport {
             RxTransport::Udp { socket, .. } => socket.local_addr().ok(),
-            RxTransport::Stream(_) => None,
+            RxTransport::Stream(_) | RxTransport::Down => None,
         }
+    }
+
+    /// udpin: judges an accepted frame's source against the locked peer; `Err` drops it.
+    fn judge_source(&mut self, src: SocketAddr, frame: &RawFrame, a: &Accepted) -> Result<(), Rejection> {
+        let now = Instant::now();
+        let Some(peer) = self.shared.peer() else {
+            if a.from_autopilot {
+                self.shared.set_peer(src);
+                self.lock.heard = Some(now);
+                self.notice(LinkNotice::PeerLocked(src));
+                return Ok(());
+            }
+            // The system is known but its autopilot not yet heard from this link: a
+            // component of it cannot fix the address.
+            self.counters.other_address += 1;
+            return Err(Rejection::OtherAddress(src));
+        };
+        if peer == src {
+            self.lock.heard = Some(now);
+            return Ok(());
+        }
+        let signed = self.can_verify && frame.is_signed();
+        let silent = self.lock.heard.map_or(Duration::MAX, |t| now.duration_since(t));
+        if a.from_autopilot && (signed || silent > self.lock.silence) {
+            self.shared.set_peer(src);
+            self.lock.heard = Some(now);
+            self.lock.announced = None;
+            self.counters.peer_moves += 1;
+            let silent_ms = silent.as_millis().min(u64::MAX as u128) as u64;
+            self.notice(LinkNotice::PeerMoved { from: peer, to: src, signed, silent_ms });
+            return Ok(());
+        }
+        self.counters.other_address += 1;
+        let due = match self.lock.announced {
+            Some((a, t)) => a != src || now.duration_since(t).as_secs_f64() >= OTHER_ADDRESS_NOTICE_S,
+            None => true,
+        };
+        if due {
+            self.lock.announced = Some((src, now));
+            let dropped = self.counters.other_address;
+            self.notice(LinkNotice::OtherAddress { from: src, dropped });
+        }
+        Err(Rejection::OtherAddress(src))
     }
 
     /// The next frame that passes the inbound policy. Cancel-safe.
@@ -437,13 +728,15 @@ impl LinkRx {
         loop {
             let datagrams = matches!(self.transport, RxTransport::Udp { .. });
             if let Some(frame) = self.parser.next_frame(datagrams) {
-                let outcome = self.filter.accept(&frame);
+                let mut outcome = self.filter.accept(&frame);
                 if let Ok(a) = &outcome {
                     if a.locked_now {
                         self.shared.autopilot.store(u16::from(frame.system_id()), Ordering::Relaxed);
                     }
                     if let (RxTransport::Udp { track_peer: true, .. }, Some(src)) = (&self.transport, self.last_src) {
-                        self.shared.set_peer(src);
+                        if let Err(r) = self.judge_source(src, &frame, a) {
+                            outcome = Err(r);
+                        }
                     }
                 }
                 return Ok(Verdict { t_unix_us: unix_now_us(), frame, outcome });
@@ -468,6 +761,7 @@ impl LinkRx {
                 0 => return Err(LinkError::Closed),
                 n => n,
             },
+            RxTransport::Down => std::future::pending().await,
         };
         self.counters.bytes += n as u64;
         self.parser.push(&self.buf[..n]);
@@ -495,7 +789,7 @@ impl LinkTx {
     pub fn local_addr(&self) -> Option<SocketAddr> {
         match &self.transport {
             TxTransport::UdpIn(s) | TxTransport::UdpOut { socket: s, .. } => s.local_addr().ok(),
-            TxTransport::Stream(_) | TxTransport::Closed => None,
+            TxTransport::Stream(_) | TxTransport::Closed | TxTransport::Down => None,
         }
     }
 
@@ -516,9 +810,16 @@ impl LinkTx {
     /// Sends `msg` as one MAVLink 2 frame within `write_timeout_s`; returns the exact bytes
     /// sent. A timeout is `LinkError::WriteTimeout`; after a torn one, `WriteClosed`.
     pub async fn send(&mut self, msg: &MavMessage) -> Result<SentFrame, LinkError> {
-        if matches!(self.transport, TxTransport::Closed) {
-            self.counters.errors += 1;
-            return Err(LinkError::WriteClosed);
+        match self.transport {
+            TxTransport::Closed => {
+                self.counters.errors += 1;
+                return Err(LinkError::WriteClosed);
+            }
+            TxTransport::Down => {
+                self.counters.down += 1;
+                return Err(LinkError::Down);
+            }
+            _ => {}
         }
         let peer = match &self.transport {
             TxTransport::UdpIn(_) => match self.shared.peer() {
@@ -540,7 +841,7 @@ impl LinkTx {
                 tokio::time::timeout(limit, socket.send_to(bytes, *dest)).await.map(|r| r.map(|_| ()))
             }
             (TxTransport::Stream(w), _) => tokio::time::timeout(limit, write_counted(w, bytes, &mut written)).await,
-            (TxTransport::UdpIn(_), None) | (TxTransport::Closed, _) => unreachable!("checked above"),
+            (TxTransport::UdpIn(_), None) | (TxTransport::Closed | TxTransport::Down, _) => unreachable!("checked above"),
         };
         match result {
             Ok(Ok(())) => {}

@@ -285,6 +285,15 @@ impl FrameParser {
         self.buf.len() - self.start
     }
 
+    /// Throws away whatever is buffered (counted as garbage): the stream it came from has
+    /// ended, and a new one does not continue its partial frame.
+    pub fn reset(&mut self) {
+        let n = self.pending();
+        self.discard(n);
+        self.buf.clear();
+        self.start = 0;
+    }
+
     /// Appends input.
     pub fn push(&mut self, bytes: &[u8]) {
         if self.start > 0 && self.start == self.buf.len() {

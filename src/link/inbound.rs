@@ -62,6 +62,10 @@ pub enum Rejection {
     OtherSystem(u8),
     #[error("no autopilot identified yet")]
     BeforeAutopilot,
+    /// udpin: accepted by this filter, but from another address than the locked autopilot's
+    /// (`connection`'s address lock decides this, not the filter).
+    #[error("from {0}, not the autopilot's address")]
+    OtherAddress(std::net::SocketAddr),
 }
 
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]

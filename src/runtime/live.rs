@@ -13,10 +13,28 @@
 //!
 //! Every time handed to the core, and every tlog timestamp, is the core's clock; a step of
 //! the wall clock after start changes nothing here.
+//!
+//! # When the transport fails
+//! A read error or end of stream (a serial hangup, a TCP close or reset), or a send that
+//! leaves the link unusable (`LinkError::WriteClosed` after a torn TCP write, an I/O error
+//! other than the transient ones), does not end the run. The driver closes the link
+//! (`connection::Link::close`), feeds `Event::LinkDown` to the core (link loss latched at
+//! once, as for a silent link), and goes on: ticks, heartbeat attempts (counted as
+//! `sends_while_down`), the detection socket and the tlog all continue. The transport is
+//! reopened in the select loop itself (`Reopen`, never blocking a tick): the first attempt
+//! `[link] reconnect_min_s` (0.1 s) after the failure, each failure doubling the wait up to
+//! `reconnect_max_s` (2 s), each attempt bounded by `REOPEN_TIMEOUT`, for as long as it takes.
+//! STATUSTEXTs said while the link is down (the link-loss latch among them) are held, the
+//! last `HELD_NOTICES`, and sent once it is back, followed by `link reopened after …`.
+//! After that the core's rules apply unchanged: the supervisor waits for the autopilot's
+//! heartbeat, the streams are asked for again, and only the operator's edge into
+//! offboard/GUIDED re-engages.
 
+use std::collections::VecDeque;
 use std::future::Future;
 use std::net::SocketAddr;
 use std::path::PathBuf;
+use std::pin::Pin;
 use std::time::{Duration, Instant};
 
 use tokio::time::MissedTickBehavior;
@@ -29,7 +47,7 @@ use crate::config::ConfigError;
 use crate::detection::udp::UdpSource;
 use crate::detection::{DetectionCounters, DetectionSource, Frame as DetFrame, Receipt, Validator};
 use crate::flight::{Action, CoreConfig, Event, FlightCore, SetpointOut};
-use crate::link::connection::{self, unix_now_s, unix_now_us, unix_us_to_s, LinkError, LinkRx, LinkTx, Verdict};
+use crate::link::connection::{unix_now_s, unix_now_us, unix_us_to_s, Connector, Link, LinkError, LinkRx, Transport, Verdict};
 use crate::link::dialect::{self as apm, MavMessage, CAMERA_TRACKING_IMAGE_STATUS_DATA, HOME_POSITION_DATA};
 use crate::link::flavour::ModeRequest;
 use crate::link::messages;
@@ -177,6 +195,19 @@ pub struct Summary {
     pub tlog_lost: u64,
     /// Rejected frames not recorded (over `[tlog] foreign_per_s` for their source).
     pub tlog_foreign_skipped: u64,
+    /// udpin: frames from another address than the locked autopilot's (dropped; module doc
+    /// of `link::connection`, "The udpin address lock").
+    pub rejected_other_address: u64,
+    /// udpin: times the autopilot's address moved (signed, or after `link_timeout_s`).
+    pub link_peer_moves: u64,
+    /// Times the transport failed and was closed for reopening.
+    pub link_failures: u64,
+    /// Successful reopens.
+    pub link_reopens: u64,
+    /// Reopen attempts that failed (the device absent, the connection refused, a timeout).
+    pub link_reopen_failures: u64,
+    /// Sends refused while the link was down (heartbeats, mostly).
+    pub sends_while_down: u64,
     /// The file written, if any.
     pub tlog_path: Option<PathBuf>,
     /// Detection received → setpoint sent, for the setpoints a box triggered.
@@ -227,7 +258,7 @@ pub async fn run(cfg: RunConfig, shutdown: impl Future<Output = ()> + Send + 'st
 pub async fn start(cfg: RunConfig) -> Result<RunHandle, RunError> {
     let live = Live::open(cfg).await?;
     let detection_addr = live.detections.local_addr();
-    let link_addr = live.tx.local_addr();
+    let link_addr = live.link.tx.local_addr();
     let tlog_path = live.summary.tlog_path.clone();
     let (tx, rx) = tokio::sync::oneshot::channel();
     let join = tokio::spawn(live.run(async move {
@@ -316,11 +347,53 @@ impl CoreClock {
     }
 }
 
+/// One reopen attempt is given this long (a TCP connect to a host that does not answer).
+pub const REOPEN_TIMEOUT: Duration = Duration::from_secs(2);
+/// STATUSTEXTs held while the link is down (the oldest are dropped beyond this).
+pub const HELD_NOTICES: usize = 8;
+
+type Connecting = Pin<Box<dyn Future<Output = Result<Transport, LinkError>> + Send>>;
+
+/// The link is down and being reopened (module doc, "When the transport fails").
+struct Reopen {
+    connector: Connector,
+    since: Instant,
+    /// Failed attempts so far.
+    failures: u32,
+    next_at: tokio::time::Instant,
+    /// The attempt in flight, kept across select turns (cancel-safe `reopen`).
+    connecting: Option<Connecting>,
+}
+
+/// Waits for the next attempt's time, then for the attempt. Cancel-safe: the attempt in
+/// flight is kept in `r`. Never completes while the link is up (`None`).
+async fn reopen(r: &mut Option<Reopen>) -> Result<Transport, LinkError> {
+    let Some(r) = r else { return std::future::pending().await };
+    if r.connecting.is_none() {
+        tokio::time::sleep_until(r.next_at).await;
+        let connect = r.connector.clone().connect();
+        r.connecting = Some(Box::pin(async move {
+            match tokio::time::timeout(REOPEN_TIMEOUT, connect).await {
+                Ok(result) => result,
+                Err(_) => Err(LinkError::Io(std::io::Error::new(std::io::ErrorKind::TimedOut, "reopen timed out"))),
+            }
+        }));
+    }
+    let result = r.connecting.as_mut().expect("set above").await;
+    r.connecting = None;
+    result
+}
+
 struct Live {
     cfg: RunConfig,
     clock: CoreClock,
-    rx: LinkRx,
-    tx: LinkTx,
+    link: Link,
+    /// Some while the link is down.
+    reopen: Option<Reopen>,
+    /// The transport failed since the last turn: the core hears `LinkDown` at the next one.
+    link_failed: bool,
+    /// STATUSTEXTs said while the link was down: (text, warning).
+    held: VecDeque<(String, bool)>,
     detections: Detections,
     tlog: Option<TlogWriter>,
     records: Recorder,
@@ -331,7 +404,7 @@ struct Live {
 impl Live {
     async fn open(cfg: RunConfig) -> Result<Live, RunError> {
         let core = FlightCore::new(CoreConfig::from_run(&cfg))?;
-        let (rx, tx) = connection::open(&cfg.link, &cfg.autopilot, &cfg.security).await?;
+        let link = Link::open(&cfg.link, &cfg.autopilot, &cfg.security, cfg.runtime.link_timeout_s).await?;
         let detections = match cfg.detection.source {
             DetectionSource::Udp => Detections::Udp(
                 UdpSource::bind(cfg.detection.clone(), &cfg.camera.intrinsics)
@@ -345,8 +418,10 @@ impl Live {
         let tlog = tlog_path.as_ref().map(|p| create_tlog(p, &cfg.tlog)).transpose()?;
         Ok(Live {
             clock,
-            rx,
-            tx,
+            link,
+            reopen: None,
+            link_failed: false,
+            held: VecDeque::new(),
             detections,
             tlog,
             records: Recorder::new(clock.start_unix_us),
@@ -376,30 +451,27 @@ impl Live {
         tracing::info!(link = %self.cfg.link.url, dry_run = self.cfg.runtime.dry_run,
             tlog = ?self.summary.tlog_path, "boxtrack run started");
         let clock = self.clock;
-        let failure = loop {
+        loop {
+            if std::mem::take(&mut self.link_failed) {
+                self.feed(Event::LinkDown, None).await?;
+            }
             tokio::select! {
                 biased;
-                _ = &mut shutdown => break None,
+                _ = &mut shutdown => break,
                 _ = tick.tick() => self.feed(Event::Tick, None).await?,
                 _ = heartbeat.tick() => {
                     self.send_heartbeat().await?;
                     self.tlog_tick().await?;
                 }
-                input = next_input(&mut self.rx, &mut self.detections, clock) => match input {
+                r = reopen(&mut self.reopen), if self.reopen.is_some() => self.on_reopen(r).await?,
+                input = next_input(&mut self.link.rx, &mut self.detections, clock) => match input {
                     Input::Link(Ok(v)) => self.on_verdict(v).await?,
-                    Input::Link(Err(e)) => break Some(e),
+                    Input::Link(Err(e)) => self.fail_link(e),
                     Input::Detection(Ok(Some(frame))) => self.on_detection_frame(frame).await?,
                     Input::Detection(Ok(None)) => {}
                     Input::Detection(Err(e)) => tracing::warn!("detection socket: {e}"),
                 },
             }
-        };
-        if let Some(e) = failure {
-            // The transport failed: the core latches link loss (recorded, said) before the
-            // run ends with the error.
-            self.feed(Event::LinkDown, None).await.ok();
-            self.finish().ok();
-            return Err(e.into());
         }
         // Bounded: every send below has the link's write timeout.
         self.feed(Event::Shutdown, None).await?;
@@ -417,7 +489,8 @@ impl Live {
             self.summary.tlog_errors += t.write_errors;
             self.summary.tlog_foreign_skipped = t.foreign_skipped;
         }
-        let rx = self.rx.counters();
+        let rx = self.link.rx.counters();
+        let tx = self.link.tx.counters();
         let c = self.core.counters();
         let t = self.core.target().counters();
         let s = &mut self.summary;
@@ -427,9 +500,14 @@ impl Live {
             + rx.inbound.undecodable
             + rx.inbound.other_system
             + rx.inbound.before_autopilot;
-        s.frames_out = self.tx.counters().frames;
+        s.frames_out = tx.frames;
+        s.sends_while_down = tx.down;
+        s.rejected_other_address = rx.other_address;
+        s.link_peer_moves = rx.peer_moves;
+        s.link_failures = rx.closes;
+        s.link_reopens = rx.reopens;
         s.rejected_signing = rx.inbound.unsigned_rejected + rx.inbound.bad_signature;
-        s.rejected_foreign += rx.inbound.other_system + rx.inbound.before_autopilot;
+        s.rejected_foreign += rx.inbound.other_system + rx.inbound.before_autopilot + rx.other_address;
         s.undecodable = rx.inbound.undecodable;
         s.link_garbage_bytes = rx.parser.garbage_bytes;
         s.link_crc_errors = rx.parser.crc_errors;
@@ -453,9 +531,60 @@ impl Live {
         Ok(s.clone())
     }
 
+    // ---- the transport failing and coming back -------------------------------------------
+
+    /// The transport failed: close it, start reopening, and have the core hear `LinkDown`
+    /// at the top of the next turn (not from inside the action being carried out).
+    fn fail_link(&mut self, e: LinkError) {
+        if self.link.is_down() {
+            return;
+        }
+        tracing::warn!(link = %self.link.url(), "link failed, reopening: {e}");
+        self.link.close();
+        self.link_failed = true;
+        self.reopen = Some(Reopen {
+            connector: self.link.connector(),
+            since: Instant::now(),
+            failures: 0,
+            next_at: tokio::time::Instant::now() + self.cfg.link.reconnect_delay(0),
+            connecting: None,
+        });
+    }
+
+    async fn on_reopen(&mut self, result: Result<Transport, LinkError>) -> Result<(), RunError> {
+        let Some(r) = &mut self.reopen else { return Ok(()) };
+        match result {
+            Err(e) => {
+                if r.failures == 0 {
+                    tracing::warn!(link = %self.link.url(), "reopen failed (retrying with backoff): {e}");
+                } else {
+                    tracing::debug!(link = %self.link.url(), attempt = r.failures + 1, "reopen failed: {e}");
+                }
+                r.failures += 1;
+                r.next_at = tokio::time::Instant::now() + self.cfg.link.reconnect_delay(r.failures);
+                self.summary.link_reopen_failures += 1;
+                Ok(())
+            }
+            Ok(t) => {
+                let (down_s, attempts) = (r.since.elapsed().as_secs_f64(), r.failures + 1);
+                self.reopen = None;
+                self.link.resume(t);
+                tracing::info!(link = %self.link.url(), down_s, attempts, "link reopened");
+                while let Some((text, warning)) = self.held.pop_front() {
+                    self.say(&text, warning).await?;
+                }
+                let text = format!("boxtrack: link reopened after {down_s:.1} s ({attempts} attempts)");
+                self.say(&text, false).await
+            }
+        }
+    }
+
     // ---- inbound ------------------------------------------------------------------------
 
     async fn on_verdict(&mut self, v: Verdict) -> Result<(), RunError> {
+        while let Some(n) = self.link.rx.take_notice() {
+            self.say(&n.to_string(), n.is_warning()).await?;
+        }
         let now_us = self.clock.now_us();
         match &v.outcome {
             Ok(_) => self.record_frame(now_us, v.frame.bytes()),
@@ -545,7 +674,7 @@ impl Live {
 
     /// Encodes and sends one setpoint; returns whether it went out on the link.
     async fn send_setpoint(&mut self, out: SetpointOut, cmd: Command) -> Result<bool, RunError> {
-        let Some(target) = self.tx.target() else { return Ok(false) };
+        let Some(target) = self.link.tx.target() else { return Ok(false) };
         let boot_ms = self.clock.boot_ms();
         let msg = match out {
             SetpointOut::Velocity(sp) => messages::velocity_setpoint(target, boot_ms, &sp),
@@ -573,7 +702,7 @@ impl Live {
     }
 
     async fn request_mode(&mut self, goal: ModeGoal) -> Result<(), RunError> {
-        let (Some(target), Some(autopilot)) = (self.tx.target(), self.core.autopilot()) else { return Ok(()) };
+        let (Some(target), Some(autopilot)) = (self.link.tx.target(), self.core.autopilot()) else { return Ok(()) };
         let req = match goal {
             ModeGoal::Guided => ModeRequest::Commandable,
             ModeGoal::Land => ModeRequest::Land,
@@ -593,7 +722,7 @@ impl Live {
     }
 
     async fn request_streams(&mut self) -> Result<(), RunError> {
-        let Some(target) = self.tx.target() else { return Ok(()) };
+        let Some(target) = self.link.tx.target() else { return Ok(()) };
         let hz = self.cfg.link.telemetry_rate_hz;
         let rates = StreamRates { attitude_hz: hz, position_hz: hz };
         for m in crate::link::vehicle::stream_request_messages(target, &rates) {
@@ -603,7 +732,7 @@ impl Live {
     }
 
     async fn request_home(&mut self) -> Result<(), RunError> {
-        let Some(target) = self.tx.target() else { return Ok(()) };
+        let Some(target) = self.link.tx.target() else { return Ok(()) };
         self.send_or_record(&messages::request_message(target, HOME_POSITION_DATA::ID)).await
     }
 
@@ -630,6 +759,13 @@ impl Live {
             self.record_only(&msg);
             return Ok(());
         }
+        if self.link.is_down() {
+            if self.held.len() >= HELD_NOTICES {
+                self.held.pop_front();
+            }
+            self.held.push_back((text.to_owned(), warning));
+            return Ok(());
+        }
         self.send(&msg).await.map(|_| ())
     }
 
@@ -639,31 +775,36 @@ impl Live {
         if self.send(&messages::heartbeat()).await? {
             self.summary.heartbeats_sent += 1;
         }
-        if self.tx.target().is_some() {
+        if self.link.tx.target().is_some() {
             self.send_or_record(&messages::timesync_request(self.clock.now_us())).await?;
         }
         Ok(())
     }
 
-    /// Sends one frame and records it; `Ok(false)` if the link had nobody to send to yet
-    /// or the write timed out (transient, counted). Other link errors end the run.
+    /// Sends one frame and records it; `Ok(false)` if it did not go out: nobody to send to
+    /// yet, a write timeout (transient, counted), the link down (counted by the link), or a
+    /// failure that leaves the link unusable (then it is reopened: `fail_link`).
     async fn send(&mut self, msg: &MavMessage) -> Result<bool, RunError> {
-        match self.tx.send(msg).await {
+        match self.link.tx.send(msg).await {
             Ok(sent) => {
                 self.record_frame(self.clock.now_us(), sent.frame.bytes());
                 Ok(true)
             }
+            Err(LinkError::Down) => Ok(false),
             Err(e) if e.is_transient() => {
                 self.summary.send_transient_errors += 1;
                 Ok(false)
             }
-            Err(e) => Err(e.into()),
+            Err(e) => {
+                self.fail_link(e);
+                Ok(false)
+            }
         }
     }
 
     /// A frame that goes to the tlog only (our records; what a dry run would have sent).
     fn record_only(&mut self, msg: &MavMessage) {
-        let system = self.tx.system_id();
+        let system = self.link.tx.system_id();
         let now_us = self.clock.now_us();
         let Some(w) = &mut self.tlog else { return };
         let r = w.write_record(now_us, system, msg).map(|_| ());
@@ -722,7 +863,7 @@ impl std::fmt::Debug for SummaryLine<'_> {
         write!(
             f,
             "in={} out={} setpoints={} proof_of_life={} dry={} modes={} hb={} rejected(sign={} foreign={} undecodable={}) \
-             det(datagrams={} dropped={} fused={} rejected={}) tlog(records={} errors={} lost={} foreign_skipped={}) latency(n={} p50={:?}us p99={:?}us max={:?}us)",
+             det(datagrams={} dropped={} fused={} rejected={}) link(failures={} reopens={} other_address={} peer_moves={}) tlog(records={} errors={} lost={} foreign_skipped={}) latency(n={} p50={:?}us p99={:?}us max={:?}us)",
             s.frames_in,
             s.frames_out,
             s.setpoints_sent,
@@ -737,6 +878,10 @@ impl std::fmt::Debug for SummaryLine<'_> {
             s.detection_dropped,
             s.boxes_fused,
             s.boxes_rejected,
+            s.link_failures,
+            s.link_reopens,
+            s.rejected_other_address,
+            s.link_peer_moves,
             s.records,
             s.tlog_errors,
             s.tlog_lost,
