@@ -331,19 +331,16 @@ pub enum LinkNotice {
     OtherAddress { from: SocketAddr, dropped: u64 },
 }
 
+/// As said to the GCS: at most 50 characters (one STATUSTEXT) with any IPv4 address; the
+/// details (the old address, the silence, the count) are in the `Debug` form, which the
+/// driver logs.
 impl std::fmt::Display for LinkNotice {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         match self {
-            LinkNotice::PeerLocked(a) => write!(f, "boxtrack: link locked to autopilot at {a}"),
-            LinkNotice::PeerMoved { from, to, signed: true, .. } => {
-                write!(f, "boxtrack: autopilot moved {from} -> {to} (signed)")
-            }
-            LinkNotice::PeerMoved { from, to, silent_ms, .. } => {
-                write!(f, "boxtrack: autopilot moved {from} -> {to} ({:.1} s silent)", *silent_ms as f64 / 1000.0)
-            }
-            LinkNotice::OtherAddress { from, dropped } => {
-                write!(f, "boxtrack: frames from {from} dropped (not the autopilot's address; {dropped} so far)")
-            }
+            LinkNotice::PeerLocked(a) => write!(f, "boxtrack: link locked to {a}"),
+            LinkNotice::PeerMoved { to, signed: true, .. } => write!(f, "boxtrack: peer now {to} (signed)"),
+            LinkNotice::PeerMoved { to, .. } => write!(f, "boxtrack: peer now {to} (silent)"),
+            LinkNotice::OtherAddress { from, .. } => write!(f, "boxtrack: dropped frames from {from}"),
         }
     }
 }
@@ -356,6 +353,20 @@ impl LinkNotice {
 
 /// The "frames from another address" notice is repeated at most this often (s).
 pub const OTHER_ADDRESS_NOTICE_S: f64 = 10.0;
+#[cfg(test)]
+#[test]
+fn link_notices_fit_one_statustext() {
+    let a: SocketAddr = "255.255.255.255:65535".parse().unwrap();
+    for n in [
+        LinkNotice::PeerLocked(a),
+        LinkNotice::PeerMoved { from: a, to: a, signed: true, silent_ms: 0 },
+        LinkNotice::PeerMoved { from: a, to: a, signed: false, silent_ms: 3_100 },
+        LinkNotice::OtherAddress { from: a, dropped: u64::MAX },
+    ] {
+        assert!(n.to_string().len() <= 50, "{n}");
+    }
+}
+
 /// Notices kept until the driver takes them (older ones are dropped).
 const NOTICE_QUEUE: usize = 8;
 /// The receive buffer asked for UDP link sockets (module doc, "Socket buffers").

@@ -583,6 +583,7 @@ impl Live {
 
     async fn on_verdict(&mut self, v: Verdict) -> Result<(), RunError> {
         while let Some(n) = self.link.rx.take_notice() {
+            tracing::info!(notice = ?n, "link");
             self.say(&n.to_string(), n.is_warning()).await?;
         }
         let now_us = self.clock.now_us();

@@ -260,6 +260,13 @@ impl FakeAutopilot {
         self.inner.state.lock().unwrap().telemetry_on = on;
     }
 
+    /// Starts talking to a runtime that listens (`udpin`): `addr` becomes the peer and gets
+    /// a heartbeat at once; telemetry and heartbeats follow.
+    pub async fn talk_to(&self, addr: SocketAddr) {
+        self.inner.state.lock().unwrap().peer = Some(addr);
+        send_heartbeat(&self.inner).await;
+    }
+
     /// Sends raw bytes to the runtime (garbage, hand-made frames).
     pub async fn send_bytes(&self, bytes: &[u8]) {
         let peer = self.with(|s| s.peer).expect("no peer yet");
