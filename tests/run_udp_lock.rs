@@ -64,7 +64,7 @@ async fn a_spoofer_at_another_port_cannot_take_the_udpin_link() {
     assert_eq!(got, 0, "nothing of boxtrack's reached the spoofer");
     fake.with(|s| {
         assert!(!said(s, "override"), "the supervisor never saw the spoofed HOLD: {:?}", statustexts(s));
-        assert!(said(s, "dropped frames from"), "the drops are said");
+        assert!(said(s, "not the autopilot: "), "the drops are said");
         assert_eq!(s.custom_mode, PX4_OFFBOARD);
         let during = s.received.iter().filter(|r| r.at > start && r.at < end && is_setpoint(&r.msg)).count();
         // 50 Hz for SPOOF_S, with room for a loaded machine.

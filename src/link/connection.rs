@@ -340,7 +340,7 @@ impl std::fmt::Display for LinkNotice {
             LinkNotice::PeerLocked(a) => write!(f, "boxtrack: link locked to {a}"),
             LinkNotice::PeerMoved { to, signed: true, .. } => write!(f, "boxtrack: peer now {to} (signed)"),
             LinkNotice::PeerMoved { to, .. } => write!(f, "boxtrack: peer now {to} (silent)"),
-            LinkNotice::OtherAddress { from, .. } => write!(f, "boxtrack: dropped frames from {from}"),
+            LinkNotice::OtherAddress { from, .. } => write!(f, "boxtrack: not the autopilot: {from}"),
         }
     }
 }
