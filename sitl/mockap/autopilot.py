@@ -147,6 +147,10 @@ class Autopilot:
             if self.fl.lookup(name) is None:
                 raise ValueError(f"--pilot-mode-change: unknown {cfg.autopilot} mode {name!r}")
         self._tick = 0
+        # The boot clock is the mock's time minus this (a reboot restarts it from zero).
+        self.boot_t0 = 0.0
+        self.pending_reboots = list(faults.reboots)
+        self.reboots = 0
         self._statustext_last: Dict[str, float] = {}
         self._pending_text: List[Tuple[int, str]] = []
         self._msg_cache: Dict[int, object] = {}
@@ -293,7 +297,35 @@ class Autopilot:
         if self.truth is not None and self._tick % 2 == 0:
             self.truth.write(self.unix(), t, s, self.mode.name, self.armed)
 
+    def boot_s(self, t: float) -> float:
+        """The autopilot's boot clock at mock time t (what time_boot_ms says)."""
+        return t - self.boot_t0
+
+    def _reboot(self, t: float) -> None:
+        """An in-flight reboot: the boot clock starts again, the stream table is the
+        defaults again on every link (what a companion asked for is gone), and the mode is
+        the start mode; the system id stays. The kinematic state carries on."""
+        self.boot_t0 = t
+        self.reboots += 1
+        for link in self.links:
+            link.intervals.clear()
+            link.next_due.clear()
+            for mid in DEFAULT_STREAMS:
+                link.intervals[mid] = self._default_interval(mid)
+                if link.intervals[mid] is not None:
+                    link.next_due[mid] = t
+        self.sp = None
+        self.last_signal_t = -1e9
+        self.ap_timed_out = False
+        self._log(f"reboot at {t:.2f}")
+        self._event(t, "REBOOT", {"n": self.reboots})
+        start = self.fl.air_start_mode if not self.state.landed else self.fl.ground_start_mode
+        self.set_mode(self.fl.mode(start), t, "reboot")
+
     def _mode_logic(self, t: float) -> None:
+        while self.pending_reboots and self.pending_reboots[0] <= t:
+            self.pending_reboots.pop(0)
+            self._reboot(t)
         while self.pending_mode_changes and self.pending_mode_changes[0][0] <= t:
             _, name = self.pending_mode_changes.pop(0)
             self.set_mode(self.fl.lookup(name), t, "pilot")
@@ -436,7 +468,7 @@ class Autopilot:
 
     def _on_TIMESYNC(self, msg, link, addr, t):
         if msg.tc1 == 0:
-            self._reply(link, addr, M.MAVLink_timesync_message(int(t * 1e9), msg.ts1), t)
+            self._reply(link, addr, M.MAVLink_timesync_message(int(self.boot_s(t) * 1e9), msg.ts1), t)
 
     # -- commands
     def _on_COMMAND_LONG(self, msg, link, addr, t):
@@ -843,7 +875,7 @@ class Autopilot:
 
     def _build(self, mid: int, t: float):
         s = self.state
-        boot_ms = int(t * 1000) & 0xFFFFFFFF
+        boot_ms = int(self.boot_s(t) * 1000) & 0xFFFFFFFF
         if mid == M.MAVLINK_MSG_ID_HEARTBEAT:
             return self.heartbeat()
         if mid == M.MAVLINK_MSG_ID_ATTITUDE:

@@ -88,6 +88,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="garbage datagrams per second per link (some are frames with a bad CRC)")
     p.add_argument("--pilot-mode-change", action="append", default=[], metavar="T:MODE",
                    help="at T s the pilot switches to MODE (e.g. 12.0:POSCTL, 12.0:LOITER)")
+    p.add_argument("--reboot-at", type=float, action="append", default=[], metavar="T",
+                   help="at T s the autopilot reboots in flight: time_boot_ms (and TIMESYNC, "
+                        "SYSTEM_TIME) start again from zero, the same system id, every link's "
+                        "stream rates back to the defaults, the mode back to the flavour's "
+                        "start mode (the vehicle keeps flying: a simulation convenience). "
+                        "Repeatable.")
     p.add_argument("--seed", type=int, default=None)
     # records
     p.add_argument("--truth", default=None, metavar="FILE", help="ground-truth CSV at 50 Hz")
@@ -113,7 +119,9 @@ def main(argv: Optional[List[str]] = None) -> int:
             hb_pauses=[parse_window(w) for w in args.hb_pause],
             mode_changes=[parse_mode_change(m) for m in args.pilot_mode_change],
             loss=args.loss, latency_s=args.latency / 1000.0, jitter_s=args.jitter / 1000.0,
-            garbage_rate=args.garbage, rng=random.Random(args.seed))
+            garbage_rate=args.garbage, reboots=sorted(args.reboot_at), rng=random.Random(args.seed))
+        if any(t < 0 for t in args.reboot_at):
+            raise ValueError("--reboot-at: negative time")
         cfg = Config(autopilot=args.autopilot, vehicle_type=args.vehicle_type, sysid=args.sysid, hb_rate=args.hb_rate,
                      tau=args.tau, tau_att=args.tau_att, start_airborne=args.start_airborne,
                      start_pos=args.start_pos, start_yaw_deg=args.start_yaw,

@@ -1,7 +1,7 @@
 """The command-line fault schedule: what is broken, and when.
 
 Owns parsing of ``--blackout START:DURATION``, ``--hb-pause START:DURATION``,
-``--pilot-mode-change T:MODE`` and the random I/O faults (``--loss``, ``--latency``,
+``--pilot-mode-change T:MODE``, ``--reboot-at T`` and the random I/O faults (``--loss``, ``--latency``,
 ``--jitter``, ``--garbage``), and answers "is X active at time t" (t = seconds since mock
 start, the mock's boot clock). The link layer and the autopilot ask; nothing here does I/O.
 """
@@ -41,6 +41,7 @@ class Faults:
     latency_s: float = 0.0  # added to every outgoing datagram
     jitter_s: float = 0.0  # plus U(0, jitter) (order preserved per destination)
     garbage_rate: float = 0.0  # garbage datagrams per second per link
+    reboots: List[float] = field(default_factory=list)  # mock times of autopilot reboots
     rng: random.Random = field(default_factory=random.Random)
 
     @staticmethod

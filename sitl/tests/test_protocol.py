@@ -277,3 +277,22 @@ def test_udpout_link_and_sigint(tmp_path):
             p.wait()
         p.stdout.close()
         lst.close()
+
+
+def test_reboot_at_restarts_the_boot_clock_and_the_streams(mock, companion):
+    """--reboot-at: time_boot_ms starts again from zero, the same system id, a requested
+    rate is forgotten (the default again), the mode is the start mode again."""
+    h = mock("--reboot-at", "6", "--start-airborne", "10")
+    c = companion(h.companion_port)
+    c.heartbeat()
+    # Ask LOCAL_POSITION_NED at 5 Hz (default 30 Hz) and see it take effect.
+    assert c.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 200_000) == 0
+    assert rate(c, "LOCAL_POSITION_NED", 1.0) < 8
+    before = c.wait_for(types=["LOCAL_POSITION_NED"]).time_boot_ms
+    assert before < 6000
+    # Across the reboot: the boot clock jumps back by ~6 s.
+    after = c.wait_for(lambda m: m.time_boot_ms < before, types=["LOCAL_POSITION_NED"], timeout=10.0)
+    assert after.get_srcSystem() == 1 and after.time_boot_ms < 1500
+    assert rate(c, "LOCAL_POSITION_NED", 1.0) > 20, "the stream is back at its default rate"
+    hb = c.heartbeat()
+    assert hb.custom_mode == PX4_HOLD
