@@ -19,6 +19,7 @@ pub mod detection;
 pub mod estimator;
 pub mod fake_detector;
 pub mod flight;
+pub mod fuzz;
 pub mod geometry;
 pub mod link;
 pub mod replay;
