@@ -40,7 +40,7 @@ def test_mavsdk_arm_takeoff_land(mock, autopilot):
     assert 2.3 <= summary["max_alt_m"] <= 2.8
     # MAVSDK's names: ArduPilot GUIDED is OFFBOARD, STABILIZE is STABILIZED.
     expected = {"px4": ["HOLD", "TAKEOFF", "HOLD", "LAND"],
-                "ardupilot": ["STABILIZED", "OFFBOARD", "LAND"]}[autopilot]
+                "ardupilot": ["STABILIZED", "OFFBOARD", "HOLD", "LAND"]}[autopilot]  # GUIDED takeoff, then LOITER
     assert summary["modes_seen"] == expected
     cmds = [r["fields"]["command"] for r in h.commands() if r["type"] == "COMMAND_LONG"]
     assert mavlink.MAV_CMD_COMPONENT_ARM_DISARM in cmds and mavlink.MAV_CMD_NAV_TAKEOFF in cmds
