@@ -29,6 +29,8 @@ enum Command {
     FakeDetector(commands::fake_detector::Args),
     /// Re-run the estimator from a tlog and compare with the estimates it recorded.
     Replay(commands::replay::Args),
+    /// Write a flight's tlog as one self-contained HTML page: summary and plots.
+    Report(commands::report::Args),
 }
 
 fn main() -> std::process::ExitCode {
@@ -41,6 +43,7 @@ fn main() -> std::process::ExitCode {
         Command::CheckConfig(a) => commands::check_config::main(a),
         Command::FakeDetector(a) => commands::fake_detector::main(a),
         Command::Replay(a) => commands::replay::main(a),
+        Command::Report(a) => commands::report::main(a),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

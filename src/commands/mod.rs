@@ -6,5 +6,6 @@ pub mod check_config;
 pub mod envelope;
 pub mod fake_detector;
 pub mod replay;
+pub mod report;
 pub mod run;
 pub mod sim;

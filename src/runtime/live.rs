@@ -34,7 +34,7 @@ use crate::link::dialect::{self as apm, MavMessage, CAMERA_TRACKING_IMAGE_STATUS
 use crate::link::flavour::ModeRequest;
 use crate::link::messages;
 use crate::link::vehicle::StreamRates;
-use crate::tlog::records::Recorder;
+use crate::tlog::records::{counter_values, Recorder, COUNTERS};
 use crate::tlog::{TlogError, TlogWriter};
 
 /// Why `run` could not start or had to stop.
@@ -326,6 +326,8 @@ struct Live {
     records: Recorder,
     core: FlightCore,
     summary: Summary,
+    /// The counter records' last written values (`tlog::records::COUNTERS`).
+    counters_written: [u64; COUNTERS.len()],
 }
 
 impl Live {
@@ -352,6 +354,8 @@ impl Live {
             records: Recorder::new(clock.start_unix_us),
             core,
             summary: Summary { tlog_path, ..Summary::default() },
+            // Never a real value: the first tick records every counter, zeros included.
+            counters_written: [u64::MAX; COUNTERS.len()],
             cfg,
         })
     }
@@ -407,6 +411,7 @@ impl Live {
     }
 
     fn finish(&mut self) -> Result<Summary, RunError> {
+        self.record_counters();
         if let Some(mut w) = self.tlog.take() {
             if let Some(n) = w.poll_health() {
                 tracing::warn!("{n}");
@@ -683,8 +688,26 @@ impl Live {
         self.tlog_result(r);
     }
 
+    /// The counters that changed since they were last recorded (drops per reason, link
+    /// garbage and CRC failures), as `NAMED_VALUE_INT` records.
+    fn record_counters(&mut self) {
+        if self.tlog.is_none() {
+            return;
+        }
+        let parser = self.rx.counters().parser;
+        let now = counter_values(&self.detections.counters().frames_dropped, parser.garbage_bytes, parser.crc_errors);
+        for i in 0..now.len() {
+            if now[i] != self.counters_written[i] {
+                self.counters_written[i] = now[i];
+                let m = self.records.counter(self.clock.now_us(), i, now[i]);
+                self.record_only(&m);
+            }
+        }
+    }
+
     /// The 1 Hz flush, and a STATUSTEXT when logging degrades, stops or resumes.
     async fn tlog_tick(&mut self) -> Result<(), RunError> {
+        self.record_counters();
         let Some(w) = &mut self.tlog else { return Ok(()) };
         let r = w.tick();
         let notice = w.poll_health();

@@ -17,7 +17,8 @@
 pub mod closed_loop;
 pub mod envelope;
 pub mod metrics;
-pub mod plot;
+/// The SVG charts, shared with `boxtrack report` (`crate::plot`).
+pub use crate::plot;
 pub mod record;
 pub mod rng;
 pub mod scenario;

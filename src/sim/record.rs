@@ -111,15 +111,16 @@ fn series_of(samples: &[Sample], f: impl Fn(&Sample) -> Option<(f64, f64)>) -> V
 /// The figures: `(file name, SVG text)`. `title` heads each figure (scenario and variant).
 pub fn figures(samples: &[Sample], title: &str) -> Vec<(&'static str, String)> {
     let xy = Panel {
-        title: format!("{title}: target trajectory in the plane (east vs north, m)"),
-        x_label: "east (m)".into(),
-        y_label: "north (m)".into(),
+        title: format!("{title}: target trajectory in the plane (E vs N, m)"),
+        x_label: "E (m)".into(),
+        y_label: "N (m)".into(),
         equal_aspect: true,
         series: vec![
             Series::new("true target", TRUTH, false, series_of(samples, |s| Some((s.truth_centre_ned_m.y, s.truth_centre_ned_m.x)))),
             Series::new("estimated target", ESTIMATE, true, series_of(samples, |s| s.est_r_ned_m.map(|r| (r.y, r.x)))),
             Series::new("vehicle", VEHICLE, false, series_of(samples, |s| Some((s.vehicle.r_ned_m.y, s.vehicle.r_ned_m.x)))),
         ],
+        ..Panel::default()
     };
     let vel = |axis: usize, name: &str| Panel {
         title: format!("{title}: target velocity, {name}"),
@@ -130,6 +131,7 @@ pub fn figures(samples: &[Sample], title: &str) -> Vec<(&'static str, String)> {
             Series::new("true", TRUTH, false, series_of(samples, |s| Some((s.t_s, s.truth_v_ned_mps[axis])))),
             Series::new("estimated", ESTIMATE, true, series_of(samples, |s| s.est_v_ned_mps.map(|v| (s.t_s, v[axis])))),
         ],
+        ..Panel::default()
     };
     let err = Panel {
         title: format!("{title}: position error of the target centre"),
@@ -137,6 +139,7 @@ pub fn figures(samples: &[Sample], title: &str) -> Vec<(&'static str, String)> {
         y_label: "error (% of range)".into(),
         equal_aspect: false,
         series: vec![Series::new("|r̂ − r| / range", ESTIMATE, false, series_of(samples, |s| s.pos_err_pct().map(|e| (s.t_s, e))))],
+        ..Panel::default()
     };
     let dist = Panel {
         title: format!("{title}: distance to the target centre minus the desired"),
@@ -144,10 +147,11 @@ pub fn figures(samples: &[Sample], title: &str) -> Vec<(&'static str, String)> {
         y_label: "distance error (m)".into(),
         equal_aspect: false,
         series: vec![Series::new("d − d_des", VEHICLE, false, series_of(samples, |s| Some((s.t_s, s.true_distance_m() - s.d_des_m))))],
+        ..Panel::default()
     };
     vec![
         ("trajectory_xy.svg", render(&[xy])),
-        ("velocity_xy.svg", render(&[vel(0, "north (X)"), vel(1, "east (Y)")])),
+        ("velocity_xy.svg", render(&[vel(0, "N"), vel(1, "E")])),
         ("position_error.svg", render(&[err, dist])),
     ]
 }

@@ -31,6 +31,11 @@
 //! - `DEBUG_VECT "TGT_RESET"`: `time_usec` = when (UNIX µs), `x, y, z` = 0. A replay resets its
 //!   estimator at this record (in file order), as the live loop did.
 //!
+//! Counters (`NAMED_VALUE_INT`, the names in `COUNTERS`): the running totals of what the
+//! runtime dropped and why (detection frames per `DropReason`, link garbage bytes, CRC
+//! failures), all of them at the first 1 Hz tick, then each when it changed (at the tick and at a normal stop), so
+//! `boxtrack report` finds them in a log cut short too (the last value is the total).
+//!
 //! `NAMED_VALUE_*.time_boot_ms` is ms since the recorder started (wraps after 49 days).
 //! Telemetry (ATTITUDE, LOCAL_POSITION_NED, HEARTBEAT…) is in the tlog as received, so with
 //! these records the estimator's inputs are all in the file.
@@ -47,7 +52,7 @@ use mavlink::dialects::ardupilotmega::{
 };
 
 use crate::camera::BoxPx;
-use crate::detection::{Frame, TimeSource};
+use crate::detection::{DropReason, Frame, TimeSource};
 use crate::estimator::{idx, Estimate};
 
 pub const NAME_DET_TIME: &str = "DET_TIME";
@@ -63,6 +68,33 @@ pub const NAME_TGT_RANGE: &str = "TGT_RANGE";
 pub const NAME_TGT_FUSE: &str = "TGT_FUSE";
 pub const NAME_TGT_VCONF: &str = "TGT_VCONF";
 pub const NAME_TGT_RESET: &str = "TGT_RESET";
+
+/// The counter records: (record name, what it counts). The first `DropReason::COUNT` are the
+/// detection frames dropped per reason, in `DropReason::ALL` order.
+pub const COUNTERS: [(&str, &str); DropReason::COUNT + 2] = [
+    ("DRP_MALF", "malformed"),
+    ("DRP_TYPE", "wrong_type"),
+    ("DRP_NONFIN", "non_finite"),
+    ("DRP_BADBOX", "bad_box"),
+    ("DRP_OUTIMG", "out_of_image"),
+    ("DRP_SIZE", "size_mismatch"),
+    ("DRP_STALE", "stale"),
+    ("DRP_FUTURE", "future"),
+    ("DRP_DUP", "duplicate"),
+    ("DRP_ORDER", "out_of_order"),
+    ("DRP_NOTALW", "not_allowed"),
+    ("LNK_GARB", "link garbage bytes"),
+    ("LNK_CRC", "link CRC failures"),
+];
+
+/// The counters' values in `COUNTERS` order.
+pub fn counter_values(frames_dropped: &[u64; DropReason::COUNT], garbage_bytes: u64, crc_errors: u64) -> [u64; DropReason::COUNT + 2] {
+    let mut v = [0; DropReason::COUNT + 2];
+    v[..DropReason::COUNT].copy_from_slice(frames_dropped);
+    v[DropReason::COUNT] = garbage_bytes;
+    v[DropReason::COUNT + 1] = crc_errors;
+    v
+}
 
 /// What the estimator did this step, as recorded in `TGT_FUSE`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -146,6 +178,11 @@ impl Recorder {
             out.push(debug_vect(NAME_DET_BOX1, t_us, b.x1, b.y1, c.id.map_or(-1.0, |i| i as f64)));
         }
         out
+    }
+
+    /// A counter record (`COUNTERS[index]`), saturated to `i32`.
+    pub fn counter(&self, t_unix_us: u64, index: usize, value: u64) -> MavMessage {
+        self.named_int(t_unix_us, COUNTERS[index].0, value.min(i32::MAX as u64) as i32)
     }
 
     /// The record of the runtime dropping the filter at `t_unix_us`.
@@ -244,6 +281,16 @@ impl RecordDecoder {
 
 #[cfg(test)]
 mod tests {
+
+    #[test]
+    fn counter_names_follow_drop_reasons_and_fit() {
+        for (i, r) in DropReason::ALL.iter().enumerate() {
+            assert_eq!(super::COUNTERS[i].1, r.name());
+            assert_eq!(r.index(), i);
+        }
+        assert!(super::COUNTERS.iter().all(|(n, _)| n.len() <= 10));
+    }
+
     use super::*;
     use crate::detection::Candidate;
     use crate::geometry::Frame as EstFrame;

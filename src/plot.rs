@@ -1,5 +1,7 @@
-//! Hand-written SVG line charts, enough for the paper's figures: a few series per panel,
-//! axes with round ticks, a legend, optionally an equal-aspect (map) panel.
+//! Hand-written SVG line charts, enough for the paper's figures and the flight report: a few
+//! series per panel, axes with round ticks (or named ticks, for a state timeline), a legend on
+//! its own background, optionally an equal-aspect (map) panel. `boxtrack sim` writes these as
+//! files (`sim::record`), `boxtrack report` inlines them in its HTML page (`report`).
 //!
 //! Owns: turning series of points into SVG text. Must never: do I/O (the caller writes the
 //! string), or emit a non-finite coordinate (non-finite points break a line instead).
@@ -31,6 +33,16 @@ pub struct Panel {
     /// Same scale on both axes (trajectories in the plane).
     pub equal_aspect: bool,
     pub series: Vec<Series>,
+    /// Named y ticks (value, label) instead of numeric ones, e.g. the states of a timeline.
+    /// Empty: numeric ticks.
+    pub y_ticks: Vec<(f64, String)>,
+}
+
+impl Panel {
+    /// Whether any series has at least one finite point.
+    pub fn has_data(&self) -> bool {
+        self.series.iter().any(|s| s.points.iter().any(|p| p.0.is_finite() && p.1.is_finite()))
+    }
 }
 
 /// Lines longer than this are thinned (every k-th point) to keep the files small.
@@ -38,13 +50,19 @@ const MAX_POINTS: usize = 4000;
 
 const PANEL_W: f64 = 720.0;
 const PANEL_H: f64 = 360.0;
-const MARGIN_L: f64 = 70.0;
+const MARGIN_L: f64 = 110.0;
 const MARGIN_R: f64 = 20.0;
 const MARGIN_T: f64 = 34.0;
 const MARGIN_B: f64 = 46.0;
 
 /// Panels stacked vertically in one SVG document.
 pub fn render(panels: &[Panel]) -> String {
+    render_with_ids(panels, "")
+}
+
+/// As `render`, with `id_prefix` before the document's element ids, so several SVGs can be
+/// inlined in one HTML page without their clip paths colliding.
+pub fn render_with_ids(panels: &[Panel], id_prefix: &str) -> String {
     let height = PANEL_H * panels.len() as f64;
     let mut s = String::new();
     let _ = writeln!(
@@ -53,7 +71,7 @@ pub fn render(panels: &[Panel]) -> String {
     );
     let _ = writeln!(s, r#"<rect width="100%" height="100%" fill="white"/>"#);
     for (i, p) in panels.iter().enumerate() {
-        render_panel(&mut s, p, i as f64 * PANEL_H);
+        render_panel(&mut s, p, i as f64 * PANEL_H, id_prefix);
     }
     s.push_str("</svg>\n");
     s
@@ -117,11 +135,11 @@ fn escape(t: &str) -> String {
     t.replace('&', "&amp;").replace('<', "&lt;").replace('>', "&gt;")
 }
 
-fn render_panel(s: &mut String, p: &Panel, y_off: f64) {
+fn render_panel(s: &mut String, p: &Panel, y_off: f64, id_prefix: &str) {
     let (x0, y0) = (MARGIN_L, y_off + MARGIN_T);
     let (w, h) = (PANEL_W - MARGIN_L - MARGIN_R, PANEL_H - MARGIN_T - MARGIN_B);
     let mut xr = Range::of(p.series.iter().flat_map(|s| s.points.iter().map(|q| &q.0)));
-    let mut yr = Range::of(p.series.iter().flat_map(|s| s.points.iter().map(|q| &q.1)));
+    let mut yr = Range::of(p.series.iter().flat_map(|s| s.points.iter().map(|q| &q.1)).chain(p.y_ticks.iter().map(|t| &t.0)));
     if p.equal_aspect {
         // Metres per pixel the same on both axes: widen the tighter one.
         let scale = (xr.span() / w).max(yr.span() / h);
@@ -141,19 +159,25 @@ fn render_panel(s: &mut String, p: &Panel, y_off: f64) {
         let _ = writeln!(s, r##"<text x="{x:.1}" y="{:.1}" text-anchor="middle">{}</text>"##, y0 + h + 16.0, fmt_tick(t, xs));
         t += xs;
     }
-    let ys = nice_step(yr.span(), 6.0);
-    let mut t = (yr.lo / ys).ceil() * ys;
-    while t <= yr.hi {
-        let y = py(t);
+    let mut y_ticks = p.y_ticks.clone();
+    if y_ticks.is_empty() {
+        let ys = nice_step(yr.span(), 6.0);
+        let mut t = (yr.lo / ys).ceil() * ys;
+        while t <= yr.hi {
+            y_ticks.push((t, fmt_tick(t, ys)));
+            t += ys;
+        }
+    }
+    for (t, label) in &y_ticks {
+        let y = py(*t);
         let _ = writeln!(s, r##"<line x1="{x0}" y1="{y:.1}" x2="{:.1}" y2="{y:.1}" stroke="#e4e4e4"/>"##, x0 + w);
-        let _ = writeln!(s, r##"<text x="{:.1}" y="{:.1}" text-anchor="end">{}</text>"##, x0 - 6.0, y + 4.0, fmt_tick(t, ys));
-        t += ys;
+        let _ = writeln!(s, r##"<text x="{:.1}" y="{:.1}" text-anchor="end">{}</text>"##, x0 - 6.0, y + 4.0, escape(label));
     }
     let _ = writeln!(s, r##"<text x="{:.1}" y="{:.1}" text-anchor="middle">{}</text>"##, x0 + w / 2.0, y0 + h + 36.0, escape(&p.x_label));
-    let (lx, ly) = (18.0, y0 + h / 2.0);
+    let (lx, ly) = (14.0, y0 + h / 2.0);
     let _ = writeln!(s, r##"<text x="{lx}" y="{ly:.1}" text-anchor="middle" transform="rotate(-90 {lx} {ly:.1})">{}</text>"##, escape(&p.y_label));
     // Series, clipped to the plot area.
-    let clip = format!("clip{}", (y_off as i64));
+    let clip = format!("{id_prefix}clip{}", (y_off as i64));
     let _ = writeln!(s, r##"<clipPath id="{clip}"><rect x="{x0}" y="{y0}" width="{w}" height="{h}"/></clipPath>"##);
     for series in &p.series {
         let stride = series.points.len().div_ceil(MAX_POINTS).max(1);
@@ -179,10 +203,22 @@ fn render_panel(s: &mut String, p: &Panel, y_off: f64) {
             series.colour
         );
     }
-    // Legend, top right.
-    for (i, series) in p.series.iter().enumerate() {
-        let ly = y0 + 14.0 + 16.0 * i as f64;
-        let lx = x0 + w - 170.0;
+    // Legend, top right, on a translucent white box so it does not hide the data under it.
+    let named: Vec<&Series> = p.series.iter().filter(|s| !s.name.is_empty()).collect();
+    if !named.is_empty() {
+        let lw = 40.0 + 7.0 * named.iter().map(|s| s.name.chars().count()).max().unwrap_or(0) as f64;
+        let _ = writeln!(
+            s,
+            r##"<rect x="{:.1}" y="{:.1}" width="{lw:.1}" height="{:.1}" fill="white" fill-opacity="0.85" stroke="#bbb"/>"##,
+            x0 + w - lw - 6.0,
+            y0 + 4.0,
+            16.0 * named.len() as f64 + 6.0
+        );
+    }
+    let lw = 40.0 + 7.0 * named.iter().map(|s| s.name.chars().count()).max().unwrap_or(0) as f64;
+    for (i, series) in named.into_iter().enumerate() {
+        let ly = y0 + 18.0 + 16.0 * i as f64;
+        let lx = x0 + w - lw;
         let dash = if series.dashed { r#" stroke-dasharray="6 4""# } else { "" };
         let _ = writeln!(s, r##"<line x1="{lx}" y1="{:.1}" x2="{:.1}" y2="{:.1}" stroke="{}" stroke-width="2"{dash}/>"##, ly - 4.0, lx + 24.0, ly - 4.0, series.colour);
         let _ = writeln!(s, r##"<text x="{:.1}" y="{ly:.1}">{}</text>"##, lx + 30.0, escape(&series.name));
@@ -212,6 +248,7 @@ mod tests {
             y_label: "y".into(),
             equal_aspect: false,
             series: vec![Series::new("truth", "black", false, pts), Series::new("estimate", "red", true, gap)],
+            y_ticks: Vec::new(),
         };
         let svg = render(&[p.clone(), Panel { equal_aspect: true, ..p }]);
         assert!(svg.starts_with("<svg") && svg.trim_end().ends_with("</svg>"));
