@@ -16,6 +16,7 @@ pub mod commands;
 pub mod config;
 pub mod controller;
 pub mod detection;
+pub mod doctor;
 pub mod estimator;
 pub mod fake_detector;
 pub mod flight;

@@ -29,6 +29,8 @@ enum Command {
     FakeDetector(commands::fake_detector::Args),
     /// Re-run the estimator from a tlog and compare with the estimates it recorded.
     Replay(commands::replay::Args),
+    /// Preflight check against the live autopilot: a checklist with the fix for each failure.
+    Doctor(commands::doctor::Args),
     /// Write a flight's tlog as one self-contained HTML page: summary and plots.
     Report(commands::report::Args),
 }
@@ -44,6 +46,11 @@ fn main() -> std::process::ExitCode {
         Command::FakeDetector(a) => commands::fake_detector::main(a),
         Command::Replay(a) => commands::replay::main(a),
         Command::Report(a) => commands::report::main(a),
+        Command::Doctor(a) => match commands::doctor::main(a) {
+            Ok(true) => Ok(()),
+            Ok(false) => return std::process::ExitCode::from(1),
+            Err(e) => Err(e),
+        },
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

@@ -56,6 +56,12 @@ PX4_PARAMS = [
     # is 5 (Hold), what PX4 does without RC. 0/1/2 -> POSCTL/ALTCTL/STABILIZED, 3 RTL,
     # 4 Land, 5 Hold, 6 Terminate (modelled as disarm), 7 Disarm.
     ("COM_OBL_RC_ACT", INT32, 5),
+    # What happens on RC loss in offboard (bit 2 set: ignored) and the companion port's MAVLink
+    # instance (MAV_1 = TELEM2): only read (boxtrack doctor), not modelled.
+    ("COM_RCL_EXCEPT", INT32, 0),
+    ("MAV_1_CONFIG", INT32, 102),
+    ("MAV_1_MODE", INT32, 2),
+    ("MAV_1_RATE", INT32, 0),
     ("COM_DISARM_LAND", REAL32, 2.0),
     ("COM_DISARM_PRFLT", REAL32, 10.0),
 ]
@@ -64,6 +70,11 @@ ARDUPILOT_PARAMS = [
     ("SYSID_THISMAV", INT16, 1),
     ("GUID_TIMEOUT", REAL32, 3.0),
     ("GUID_OPTIONS", INT32, 0),
+    # The GCS failsafe (ArduPilot's default: off) and TELEM2's protocol (2 = MAVLink 2) and
+    # baud (57 = 57600): only read (boxtrack doctor), not modelled.
+    ("FS_GCS_ENABLE", INT8, 0),
+    ("SERIAL2_PROTOCOL", INT8, 2),
+    ("SERIAL2_BAUD", INT32, 57),
     ("WPNAV_SPEED", REAL32, 1000.0),
     ("WPNAV_SPEED_UP", REAL32, 250.0),
     ("WPNAV_SPEED_DN", REAL32, 150.0),

@@ -3,6 +3,7 @@
 
 pub mod bench;
 pub mod check_config;
+pub mod doctor;
 pub mod envelope;
 pub mod fake_detector;
 pub mod replay;
