@@ -2,7 +2,8 @@
 //! a detector sending 50 boxes/s. Measures, from outside the process, detection sent →
 //! next setpoint received (p50/p99/max), and the process's CPU (share of one core) and RSS
 //! while tracking. Run: `cargo bench --bench run_latency` (uses the bench-profile binary;
-//! `BOXTRACK_BENCH_S` sets the tracking window, default 20 s).
+//! `BOXTRACK_BENCH_S` sets the tracking window, default 20 s; `BOXTRACK_BENCH_RT=N` runs the
+//! child with `[runtime] realtime_priority = N`).
 
 #[path = "../tests/run_fake/mod.rs"]
 mod run_fake;
@@ -36,6 +37,14 @@ fn proc_ctxt_switches(pid: u32) -> (u64, u64) {
     (field("voluntary_ctxt_switches:"), field("nonvoluntary_ctxt_switches:"))
 }
 
+/// (policy, rt_priority) of the process: SCHED_OTHER is 0, SCHED_FIFO 1.
+fn proc_sched(pid: u32) -> (u64, u64) {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).unwrap();
+    let after = &stat[stat.rfind(')').unwrap() + 2..];
+    let f: Vec<&str> = after.split_whitespace().collect();
+    (f[38].parse().unwrap_or(0), f[37].parse().unwrap_or(0))
+}
+
 fn loadavg() -> String {
     std::fs::read_to_string("/proc/loadavg").unwrap_or_default().split_whitespace().take(3).collect::<Vec<_>>().join(" ")
 }
@@ -58,7 +67,9 @@ async fn main() {
     let dir = std::env::temp_dir().join(format!("boxtrack-bench-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let conf = dir.join("bench.toml");
-    std::fs::write(&conf, "[runtime]\nengage = \"manual\"\nlost_s = 60.0\n").unwrap();
+    // BOXTRACK_BENCH_RT=N: the child runs with [runtime] realtime_priority = N.
+    let rt: u8 = std::env::var("BOXTRACK_BENCH_RT").ok().and_then(|s| s.parse().ok()).unwrap_or(0);
+    std::fs::write(&conf, format!("[runtime]\nengage = \"manual\"\nlost_s = 60.0\nrealtime_priority = {rt}\n")).unwrap();
     let mut child = std::process::Command::new(BIN)
         .args(["run", "--config", conf.to_str().unwrap(), "--link", &fake.url()])
         .args(["--detections", &format!("udp:127.0.0.1:{det_port}"), "--tlog", dir.join("bench.tlog").to_str().unwrap()])
@@ -100,12 +111,15 @@ async fn main() {
         .filter_map(|t| setpoints.iter().find(|s| *s >= t).map(|s| s.duration_since(*t).as_secs_f64() * 1e6))
         .collect();
     let rate = setpoints.iter().filter(|s| **s >= t0 && s.duration_since(t0).as_secs_f64() < elapsed).count() as f64 / elapsed;
+    let sched = proc_sched(pid); // while the child still runs
     let ticks_per_s = 100.0; // CLK_TCK on Linux
     let cpu = (cpu1 - cpu0) as f64 / ticks_per_s / elapsed * 100.0;
     unsafe { kill(pid as i32, 15) };
     let _ = child.wait();
     println!("boxtrack run, loopback, {:.0} s tracking at 50 frames/s of {boxes} boxes ({} frames):", elapsed, lat_us.len());
     println!("  detection sent -> setpoint received: p50 {:.0} us, p99 {:.0} us, max {:.0} us", quantile(&mut lat_us, 0.5), quantile(&mut lat_us, 0.99), quantile(&mut lat_us, 1.0));
+    let (policy, prio) = sched;
+    println!("  child scheduling: {} priority {prio} (realtime_priority = {rt})", if policy == 1 { "SCHED_FIFO" } else { "SCHED_OTHER" });
     println!("  setpoint rate {rate:.1} Hz; CPU {cpu:.2} % of one core; RSS max {:.1} MB", rss_max as f64 / 1024.0);
     println!(
         "  context switches in the window: {} voluntary, {} involuntary; load average {}",

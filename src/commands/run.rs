@@ -34,6 +34,8 @@ pub fn main(args: Args) -> anyhow::Result<()> {
     let mut cfg = super::check_config::load(&args.config)?;
     let overrides = Overrides { link: args.link, detections: args.detections, tlog: args.tlog, dry_run: args.dry_run };
     cfg.apply(&overrides).map_err(|e| anyhow::anyhow!("bad command line: {e}"))?;
+    // Before the runtime and the tlog thread exist, so they inherit it.
+    crate::runtime::realtime::apply_and_log(cfg.runtime.realtime_priority);
     let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().context("tokio runtime")?;
     let summary = rt.block_on(crate::runtime::run(cfg, shutdown_signal()))?;
     eprintln!(

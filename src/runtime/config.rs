@@ -172,6 +172,11 @@ pub struct RuntimeConfig {
     /// Below this fraction of `[link] telemetry_rate_hz`, the streams are asked for again.
     /// Default 0.5.
     pub telemetry_min_fraction: f64,
+    /// SCHED_FIFO priority (1–99) for the control loop, with all memory locked (mlockall),
+    /// when the process is permitted (root, CAP_SYS_NICE + CAP_IPC_LOCK, or an rtprio
+    /// limit); a warning says so when not, and the run goes on at normal priority. 0 = off
+    /// (default). `runtime::realtime`, docs/deploy.md.
+    pub realtime_priority: u8,
 }
 
 impl Default for RuntimeConfig {
@@ -194,6 +199,7 @@ impl Default for RuntimeConfig {
             max_boxes_per_frame: 32,
             telemetry_check_s: 2.0,
             telemetry_min_fraction: 0.5,
+            realtime_priority: 0,
         }
     }
 }
@@ -229,6 +235,12 @@ impl Validate for RuntimeConfig {
         }
         ConfigError::in_range(key, "telemetry_check_s", self.telemetry_check_s, 0.5, 60.0)?;
         ConfigError::in_range(key, "telemetry_min_fraction", self.telemetry_min_fraction, 0.0, 1.0)?;
+        if self.realtime_priority > 99 {
+            return Err(ConfigError::new(
+                ConfigError::key(key, "realtime_priority"),
+                format!("must be 0 (off) or a SCHED_FIFO priority in [1, 99], got {}", self.realtime_priority),
+            ));
+        }
         Ok(())
     }
 }

@@ -7,6 +7,7 @@
 
 pub mod config;
 pub mod live;
+pub mod realtime;
 pub mod supervisor;
 
 pub use config::RunConfig;
