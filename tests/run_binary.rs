@@ -142,3 +142,30 @@ extern "C" {
     #[link_name = "kill"]
     fn libc_kill(pid: i32, sig: i32) -> i32;
 }
+
+#[test]
+fn run_without_an_autopilot_says_it_waits_in_plain_text() {
+    // Nobody listens on this port: boxtrack waits, and says so; stderr is a pipe, so no colour.
+    let _ = std::fs::remove_file(scratch().join("waiting.tlog"));
+    let port = std::net::UdpSocket::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let child = Command::new(BIN)
+        .args(["run", "--config", "configs/sitl.toml", "--link", &format!("udpout:127.0.0.1:{port}")])
+        .args(["--detections", "udp:127.0.0.1:0", "--tlog", scratch().join("waiting.tlog").to_str().unwrap()])
+        .env("BOXTRACK_LOG", "info")
+        .env_remove("NO_COLOR")
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    std::thread::sleep(Duration::from_millis(2600));
+    // SAFETY: sending a signal to our own child.
+    assert_eq!(unsafe { libc_kill(child.id() as i32, 2) }, 0);
+    let out = child.wait_with_output().unwrap();
+    assert!(out.status.success(), "{out:?}");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains(&format!("waiting for a HEARTBEAT on udpout:127.0.0.1:{port}")), "{err}");
+    assert!(!err.contains('\u{1b}'), "ANSI escapes in redirected stderr: {err}");
+    // A normal stop is information, and the summary has no Rust Option noise.
+    assert!(err.lines().filter(|l| l.contains("boxtrack: stopped")).all(|l| l.contains("INFO")), "{err}");
+    assert!(!err.contains("Some(") && !err.contains("None"), "{err}");
+    assert!(err.contains("garbage bytes") && err.contains("CRC failures"), "{err}");
+}

@@ -38,19 +38,29 @@ pub fn main(args: Args) -> anyhow::Result<()> {
     crate::runtime::realtime::apply_and_log(cfg.runtime.realtime_priority);
     let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().context("tokio runtime")?;
     let summary = rt.block_on(crate::runtime::run(cfg, shutdown_signal()))?;
+    let us = |v: Option<u32>| v.map_or("–".to_owned(), |v| format!("{v} µs"));
+    let latency = if summary.latency.count() == 0 {
+        "no box-triggered setpoint".to_owned()
+    } else {
+        format!(
+            "detection→setpoint p50 {}, p99 {}, max {} (n = {})",
+            us(summary.latency_quantile_us(0.5)),
+            us(summary.latency_quantile_us(0.99)),
+            us(summary.latency.max_us()),
+            summary.latency.count()
+        )
+    };
     eprintln!(
-        "boxtrack run: {} setpoints sent ({} dry run, {} proof of life), {} mode requests, {} frames in, \
-         detection→setpoint p50 {:?} µs, p99 {:?} µs, max {:?} µs (n = {}); tlog {:?}",
+        "boxtrack run: {} setpoints sent ({} dry run, {} proof of life), {} mode requests, {} frames in \
+         ({} garbage bytes, {} CRC failures), {latency}; tlog {}",
         summary.setpoints_sent,
         summary.setpoints_dry_run,
         summary.proof_of_life_sent,
         summary.mode_requests_sent,
         summary.frames_in,
-        summary.latency_quantile_us(0.5),
-        summary.latency_quantile_us(0.99),
-        summary.latency.max_us(),
-        summary.latency.count(),
-        summary.tlog_path,
+        summary.link_garbage_bytes,
+        summary.link_crc_errors,
+        summary.tlog_path.as_ref().map_or("none".to_owned(), |p| p.display().to_string()),
     );
     Ok(())
 }
@@ -76,8 +86,13 @@ async fn shutdown_signal() {
     }
 }
 
-fn init_logging() {
+/// Logs to stderr; colour only on a terminal and never with `NO_COLOR` set (no-color.org),
+/// so redirected logs and the journal get plain text.
+pub(crate) fn init_logging() {
+    use std::io::IsTerminal;
     let filter = tracing_subscriber::EnvFilter::try_from_env("BOXTRACK_LOG")
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
-    let _ = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).try_init();
+    let no_color = std::env::var_os("NO_COLOR").is_some_and(|v| !v.is_empty());
+    let ansi = std::io::stderr().is_terminal() && !no_color;
+    let _ = tracing_subscriber::fmt().with_env_filter(filter).with_ansi(ansi).with_writer(std::io::stderr).try_init();
 }

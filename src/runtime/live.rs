@@ -328,7 +328,13 @@ struct Live {
     summary: Summary,
     /// The counter records' last written values (`tlog::records::COUNTERS`).
     counters_written: [u64; COUNTERS.len()],
+    /// Since when no autopilot is heard, and when that was last logged (core clock, s).
+    waiting_since: Option<f64>,
+    waiting_logged: Option<f64>,
 }
+
+/// "waiting for a HEARTBEAT" is logged this often (s).
+const WAITING_LOG_S: f64 = 5.0;
 
 impl Live {
     async fn open(cfg: RunConfig) -> Result<Live, RunError> {
@@ -356,6 +362,8 @@ impl Live {
             summary: Summary { tlog_path, ..Summary::default() },
             // Never a real value: the first tick records every counter, zeros included.
             counters_written: [u64::MAX; COUNTERS.len()],
+            waiting_since: None,
+            waiting_logged: None,
             cfg,
         })
     }
@@ -377,8 +385,8 @@ impl Live {
                 "boxtrack DRY RUN: setpoints/modes NOT sent",
             ));
         }
-        tracing::info!(link = %self.cfg.link.url, dry_run = self.cfg.runtime.dry_run,
-            tlog = ?self.summary.tlog_path, "boxtrack run started");
+        let tlog = self.summary.tlog_path.as_ref().map_or("none".to_owned(), |p| p.display().to_string());
+        tracing::info!(link = %self.cfg.link.url, dry_run = self.cfg.runtime.dry_run, %tlog, "boxtrack run started");
         let clock = self.clock;
         let failure = loop {
             tokio::select! {
@@ -386,6 +394,7 @@ impl Live {
                 _ = &mut shutdown => break None,
                 _ = tick.tick() => self.feed(Event::Tick, None).await?,
                 _ = heartbeat.tick() => {
+                    self.say_waiting();
                     self.send_heartbeat().await?;
                     self.tlog_tick().await?;
                 }
@@ -688,6 +697,22 @@ impl Live {
         self.tlog_result(r);
     }
 
+    /// While no autopilot is heard, says so every `WAITING_LOG_S` (the log only: there is
+    /// nobody to send a STATUSTEXT to).
+    fn say_waiting(&mut self) {
+        if self.core.phase() != Phase::WaitingForLink {
+            self.waiting_since = None;
+            return;
+        }
+        let now = self.clock.now_s();
+        let since = *self.waiting_since.get_or_insert(now);
+        let due = self.waiting_logged.is_none_or(|t| now - t >= WAITING_LOG_S);
+        if due && now - since >= 1.0 {
+            self.waiting_logged = Some(now);
+            tracing::info!("waiting for a HEARTBEAT on {} ({:.0} s)", self.cfg.link.url, now - since);
+        }
+    }
+
     /// The counters that changed since they were last recorded (drops per reason, link
     /// garbage and CRC failures), as `NAMED_VALUE_INT` records.
     fn record_counters(&mut self) {
@@ -736,6 +761,11 @@ fn create_tlog(path: &PathBuf, cfg: &crate::runtime::config::TlogConfig) -> Resu
     })
 }
 
+/// `123us`, or `-` when there is no value.
+fn us(v: Option<u32>) -> String {
+    v.map_or("-".to_owned(), |v| format!("{v}us"))
+}
+
 /// A compact one-line rendering of the summary for the log.
 struct SummaryLine<'a>(&'a Summary);
 
@@ -745,7 +775,7 @@ impl std::fmt::Debug for SummaryLine<'_> {
         write!(
             f,
             "in={} out={} setpoints={} proof_of_life={} dry={} modes={} hb={} rejected(sign={} foreign={} undecodable={}) \
-             det(datagrams={} dropped={} fused={} rejected={}) tlog(records={} errors={} lost={} foreign_skipped={}) latency(n={} p50={:?}us p99={:?}us max={:?}us)",
+             link(garbage_bytes={} crc={}) det(datagrams={} dropped={} fused={} rejected={}) tlog(records={} errors={} lost={} foreign_skipped={}) latency(n={} p50={} p99={} max={})",
             s.frames_in,
             s.frames_out,
             s.setpoints_sent,
@@ -756,6 +786,8 @@ impl std::fmt::Debug for SummaryLine<'_> {
             s.rejected_signing,
             s.rejected_foreign,
             s.undecodable,
+            s.link_garbage_bytes,
+            s.link_crc_errors,
             s.detection_datagrams,
             s.detection_dropped,
             s.boxes_fused,
@@ -765,9 +797,9 @@ impl std::fmt::Debug for SummaryLine<'_> {
             s.tlog_lost,
             s.tlog_foreign_skipped,
             s.latency.count(),
-            s.latency.quantile_us(0.5),
-            s.latency.quantile_us(0.99),
-            s.latency.max_us(),
+            us(s.latency.quantile_us(0.5)),
+            us(s.latency.quantile_us(0.99)),
+            us(s.latency.max_us()),
         )
     }
 }

@@ -233,7 +233,7 @@ impl Status {
         matches!(
             self,
             Status::Phase(Phase::Lost | Phase::WaitingForLink)
-                | Status::Latched(_)
+                | Status::Latched(Latch::Override | Latch::LinkLost | Latch::LostAction | Latch::StartedInGuided)
                 | Status::EngageGaveUp
                 | Status::LostActionStarted(_)
                 | Status::LostActionFailed(_)
