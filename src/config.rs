@@ -116,7 +116,9 @@ fn offending_key(text: &str, offset: Option<usize>) -> Option<String> {
     for line in text.split_inclusive('\n') {
         let trimmed = line.trim();
         if trimmed.starts_with('[') {
-            section = trimmed.trim_matches(|c| c == '[' || c == ']').trim().to_owned();
+            // `[name]  # a comment` and `[[name]]`: the name only.
+            let header = trimmed.split('#').next().unwrap_or("").trim();
+            section = header.trim_start_matches('[').trim_end_matches(']').trim().to_owned();
         }
         if offset < pos + line.len() {
             if let Some((k, _)) = trimmed.split_once('=') {
@@ -149,6 +151,12 @@ mod tests {
         fn validate(&self, _key: &str) -> Result<(), ConfigError> {
             ConfigError::positive("ctl", "gain", self.ctl.gain)
         }
+    }
+
+    #[test]
+    fn a_mistyped_header_with_a_comment_is_named_alone() {
+        let e = parse_toml::<Outer>("[ctrl]   # the controller\ngain = 1.0\n", "test").unwrap_err();
+        assert_eq!(e.key, "ctrl", "{e}");
     }
 
     #[test]

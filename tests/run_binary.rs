@@ -144,6 +144,30 @@ extern "C" {
 }
 
 #[test]
+fn config_errors_are_named_as_the_user_wrote_them_and_check_config_gives_a_verdict() {
+    let dir = scratch();
+    // A mistyped table header with a comment after it: the header alone is named.
+    let typo = dir.join("typo.toml");
+    std::fs::write(&typo, "[envelop]   # the safety envelope\nmax_speed_mps = 3.0\n").unwrap();
+    let out = check_config(&typo);
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("`envelop`: unknown field `envelop`"), "{err}");
+    assert!(!err.contains("# the safety"), "{err}");
+    // A bad --link is named --link, not the file's link.url.
+    let out = Command::new(BIN).args(["run", "--config", "configs/sitl.toml", "--link", "bogus:1"]).output().unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("`--link`") && !err.contains("link.url"), "{err}");
+    // A good file: the TOML on stdout, one verdict line on stderr.
+    let out = check_config(Path::new("configs/px4.toml"));
+    assert!(out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.lines().any(|l| l.starts_with("check-config: configs/px4.toml is valid")), "{err}");
+    assert!(!String::from_utf8_lossy(&out.stdout).contains("check-config:"));
+}
+
+#[test]
 fn run_without_an_autopilot_says_it_waits_in_plain_text() {
     // Nobody listens on this port: boxtrack waits, and says so; stderr is a pipe, so no colour.
     let _ = std::fs::remove_file(scratch().join("waiting.tlog"));

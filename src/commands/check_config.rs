@@ -1,5 +1,5 @@
 //! `boxtrack check-config FILE`: validates a `run` configuration and prints the effective
-//! configuration (defaults filled in) as TOML on stdout. A bad file exits 2 with the key and
+//! configuration (defaults filled in) as TOML on stdout, then a verdict line on stderr. A bad file exits 2 with the key and
 //! the reason on stderr. Also reads the signing key file (if configured), since `run` would
 //! fail on it. Must never: open the link or any socket, or print the signing key.
 
@@ -27,6 +27,16 @@ pub fn main(args: Args) -> anyhow::Result<()> {
         eprintln!("note: [tlog] path {} exists; `run` will refuse to overwrite it", p.display());
     }
     print!("{}", cfg.to_toml());
+    // The verdict on stderr: stdout stays a TOML file that can be saved and used.
+    eprintln!(
+        "check-config: {} is valid (link {}, autopilot {:?}, {:?} mode, engage {:?}, tlog {})",
+        args.file.display(),
+        cfg.link.url,
+        cfg.autopilot.flavour,
+        cfg.runtime.mode,
+        cfg.runtime.engage,
+        cfg.tlog.path.as_ref().map_or("none".to_owned(), |p| p.display().to_string())
+    );
     Ok(())
 }
 

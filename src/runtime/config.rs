@@ -74,6 +74,8 @@ impl RunConfig {
     pub fn apply(&mut self, o: &Overrides) -> Result<(), ConfigError> {
         if let Some(url) = &o.link {
             self.link.url = url.clone();
+            // Named as the user typed it, not as the file's `link.url`.
+            self.link.validate("link").map_err(|e| ConfigError::new("--link", e.reason))?;
         }
         if let Some(det) = &o.detections {
             let bind = det.strip_prefix("udp:").ok_or_else(|| {
@@ -404,8 +406,9 @@ mod tests {
         assert!(c.runtime.dry_run);
         let e = c.apply(&Overrides { detections: Some("tcp:1.2.3.4:5".into()), ..Default::default() }).unwrap_err();
         assert_eq!(e.key, "--detections");
+        // Named as typed on the command line, not as the file's key.
         let e = c.apply(&Overrides { link: Some("udp:1".into()), ..Default::default() }).unwrap_err();
-        assert_eq!(e.key, "link.url");
+        assert_eq!(e.key, "--link");
     }
 
     #[test]
