@@ -94,5 +94,21 @@ async fn a_recorded_flight_replays_bit_identically_and_only_with_its_own_estimat
     assert_eq!(v["identical"], true, "{v}");
     assert_eq!(v["max_abs_diff"], 0.0, "{v}");
     assert_eq!(v["matched_steps"], v["recorded_steps"], "{v}");
+
+    // Against a config that does not reproduce the flight: exit 1, unless --what-if.
+    let other_file = dir.join("other.toml");
+    std::fs::write(&other_file, other.to_toml()).unwrap();
+    let replay = |extra: &[&str]| {
+        std::process::Command::new(env!("CARGO_BIN_EXE_boxtrack"))
+            .args(["replay", tlog.to_str().unwrap(), "--config", other_file.to_str().unwrap()])
+            .args(extra)
+            .output()
+            .unwrap()
+    };
+    let out = replay(&[]);
+    assert_eq!(out.status.code(), Some(1), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(String::from_utf8_lossy(&out.stdout).contains("NOT identical"));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--what-if"));
+    assert!(replay(&["--what-if"]).status.success());
     std::fs::remove_dir_all(&dir).ok();
 }

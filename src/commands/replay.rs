@@ -1,5 +1,6 @@
-//! `boxtrack replay TLOG --config FILE [--json]`: re-runs the estimator from a flight's tlog
-//! and says whether it reproduces the recorded estimates. Must never: hold replay logic (that
+//! `boxtrack replay TLOG --config FILE [--json] [--what-if]`: re-runs the estimator from a
+//! flight's tlog and says whether it reproduces the recorded estimates (exit 1 if not,
+//! unless `--what-if` asks for the comparison on purpose). Must never: hold replay logic (that
 //! is `crate::replay`); this only loads, runs and prints.
 
 use std::path::PathBuf;
@@ -20,6 +21,10 @@ pub struct Args {
     /// Print one JSON object instead of text.
     #[arg(long)]
     pub json: bool,
+    /// A comparison on purpose (another config, a changed estimator): exit 0 even when the
+    /// replay differs. Without it a replay that does not reproduce the flight exits 1.
+    #[arg(long)]
+    pub what_if: bool,
 }
 
 pub fn main(args: Args) -> anyhow::Result<()> {
@@ -30,6 +35,13 @@ pub fn main(args: Args) -> anyhow::Result<()> {
         println!("{}", json(&report));
     } else {
         print!("{}", text(&report));
+    }
+    if !report.identical() && !args.what_if {
+        eprintln!(
+            "boxtrack replay: the replay does not reproduce the flight's estimates; replay with the flight's own \
+             config, or pass --what-if for a comparison on purpose"
+        );
+        std::process::exit(1);
     }
     Ok(())
 }
