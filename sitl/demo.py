@@ -336,16 +336,38 @@ class Flight:
         return json.loads(line) if line else {}
 
 
-def fly_scenario(f: Flight, duration_s: float, land_after_s: float = 4.0) -> dict:
+def _quiet(_msg: str) -> None:
+    pass
+
+
+def fly_scenario(f: Flight, duration_s: float, land_after_s: float = 4.0, progress=_quiet) -> dict:
     """Take off, engage, play `duration_s` of the scenario, land `land_after_s` after it
-    (about: fly.py's watch starts at take-off), stop everything but the mock; the metrics."""
+    (about: fly.py's watch starts at take-off), stop everything but the mock; the metrics.
+    `progress(text)` hears each step (demo.py prints them; the tests stay quiet)."""
     f.start_mock()
+    progress(f"mock {f.autopilot} autopilot up (udp {f.mock.companion_port}); fly.py arming and taking off")
     # fly.py watches for the scenario plus the start-up of boxtrack and the detector (~1.5 s).
     f.start_fly(watch_s=duration_s + 1.5 + land_after_s)
+    progress("airborne; starting boxtrack run")
     f.start_boxtrack()
+    progress(f"boxtrack engaged; fake detector playing {f.scenario_name} for {duration_s:.0f} s")
+    t0 = time.monotonic()
     f.start_detector(duration_s)
-    f.detector.wait_exit(duration_s + 30.0)
+    done = threading.Event()
+
+    def tick():
+        while not done.wait(10.0):
+            progress(f"  {time.monotonic() - t0:.0f} / {duration_s:.0f} s of the scenario")
+
+    ticker = threading.Thread(target=tick, daemon=True)
+    ticker.start()
+    try:
+        f.detector.wait_exit(duration_s + 30.0)
+    finally:
+        done.set()
+    progress("scenario played; fly.py landing")
     rc = f.fly.wait_exit(60.0)
+    progress(f"landed (fly.py exit {rc}); stopping boxtrack, scoring the tlog")
     f.boxtrack.stop()
     out = f.metrics()
     out.update({"autopilot": f.autopilot, "scenario": f.scenario_name, "mode": f.mode,
@@ -367,14 +389,20 @@ def main(argv=None) -> int:
     signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
     t = time.monotonic()
     f = Flight(out, a.autopilot, a.scenario, a.mode, a.boxtrack)
+
+    def progress(text: str) -> None:
+        print(f"demo.py [{time.monotonic() - t:5.1f} s] {text}", file=sys.stderr, flush=True)
+
+    progress(f"{a.autopilot}, scenario {a.scenario}, {a.mode} mode, {a.duration:.0f} s; files in {out}")
     try:
-        summary = fly_scenario(f, a.duration)
+        summary = fly_scenario(f, a.duration, progress=progress)
     except (RuntimeError, KeyboardInterrupt) as e:
         print(f"demo.py: FAILED: {e}\nlogs in {out}", file=sys.stderr)
         return 1
     finally:
         f.stop()
     summary["wall_s"] = round(time.monotonic() - t, 1)
+    progress(f"done: tlog {f.tlog} (boxtrack report {f.tlog} for the flight report), logs in {out}")
     print(json.dumps(summary))
     return 0 if summary.get("fly_exit") == 0 else 1
 
