@@ -16,11 +16,18 @@ pub struct Series {
     pub colour: &'static str,
     pub dashed: bool,
     pub points: Vec<(f64, f64)>,
+    /// A dot on the last finite point (where a track ends; visible even if it never moved).
+    pub end_marker: bool,
 }
 
 impl Series {
     pub fn new(name: &str, colour: &'static str, dashed: bool, points: Vec<(f64, f64)>) -> Self {
-        Self { name: name.to_owned(), colour, dashed, points }
+        Self { name: name.to_owned(), colour, dashed, points, end_marker: false }
+    }
+
+    pub fn with_end_marker(mut self) -> Self {
+        self.end_marker = true;
+        self
     }
 }
 
@@ -202,6 +209,9 @@ fn render_panel(s: &mut String, p: &Panel, y_off: f64, id_prefix: &str) {
             d.trim_end(),
             series.colour
         );
+        if let Some(&(x, y)) = series.points.iter().rev().find(|p| p.0.is_finite() && p.1.is_finite()).filter(|_| series.end_marker) {
+            let _ = writeln!(s, r##"<circle cx="{:.1}" cy="{:.1}" r="4" fill="{}" clip-path="url(#{clip})"/>"##, px(x), py(y), series.colour);
+        }
     }
     // Legend, top right, on a translucent white box so it does not hide the data under it.
     let named: Vec<&Series> = p.series.iter().filter(|s| !s.name.is_empty()).collect();

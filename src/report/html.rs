@@ -240,8 +240,9 @@ fn plots(o: &mut String, f: &Flight, opt: &PageOptions) {
             y_label: "N (m)".into(),
             equal_aspect: true,
             series: vec![
-                Series::new("vehicle", VEHICLE, false, f.vehicle_ned.iter().map(|p| (p.2, p.1)).collect()),
-                Series::new("estimated target", TARGET, true, f.target_ned.iter().map(|p| (p.2, p.1)).collect()),
+                Series::new("vehicle (dot: where it ended)", VEHICLE, false, f.vehicle_ned.iter().map(|p| (p.2, p.1)).collect())
+                    .with_end_marker(),
+                Series::new("estimated target", TARGET, true, f.target_ned.iter().map(|p| (p.2, p.1)).collect()).with_end_marker(),
             ],
             ..Panel::default()
         },
