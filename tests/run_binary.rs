@@ -142,3 +142,54 @@ extern "C" {
     #[link_name = "kill"]
     fn libc_kill(pid: i32, sig: i32) -> i32;
 }
+
+#[test]
+fn config_errors_are_named_as_the_user_wrote_them_and_check_config_gives_a_verdict() {
+    let dir = scratch();
+    // A mistyped table header with a comment after it: the header alone is named.
+    let typo = dir.join("typo.toml");
+    std::fs::write(&typo, "[envelop]   # the safety envelope\nmax_speed_mps = 3.0\n").unwrap();
+    let out = check_config(&typo);
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("`envelop`: unknown field `envelop`"), "{err}");
+    assert!(!err.contains("# the safety"), "{err}");
+    // A bad --link is named --link, not the file's link.url.
+    let out = Command::new(BIN).args(["run", "--config", "configs/sitl.toml", "--link", "bogus:1"]).output().unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("`--link`") && !err.contains("link.url"), "{err}");
+    // A good file: the TOML on stdout, one verdict line on stderr.
+    let out = check_config(Path::new("configs/px4.toml"));
+    assert!(out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.lines().any(|l| l.starts_with("check-config: configs/px4.toml is valid")), "{err}");
+    assert!(!String::from_utf8_lossy(&out.stdout).contains("check-config:"));
+}
+
+#[test]
+fn run_without_an_autopilot_says_it_waits_in_plain_text() {
+    // Nobody listens on this port: boxtrack waits, and says so; stderr is a pipe, so no colour.
+    let _ = std::fs::remove_file(scratch().join("waiting.tlog"));
+    let port = std::net::UdpSocket::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let child = Command::new(BIN)
+        .args(["run", "--config", "configs/sitl.toml", "--link", &format!("udpout:127.0.0.1:{port}")])
+        .args(["--detections", "udp:127.0.0.1:0", "--tlog", scratch().join("waiting.tlog").to_str().unwrap()])
+        .env("BOXTRACK_LOG", "info")
+        .env_remove("NO_COLOR")
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    std::thread::sleep(Duration::from_millis(2600));
+    // SAFETY: sending a signal to our own child.
+    assert_eq!(unsafe { libc_kill(child.id() as i32, 2) }, 0);
+    let out = child.wait_with_output().unwrap();
+    assert!(out.status.success(), "{out:?}");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains(&format!("waiting for a HEARTBEAT on udpout:127.0.0.1:{port}")), "{err}");
+    assert!(!err.contains('\u{1b}'), "ANSI escapes in redirected stderr: {err}");
+    // A normal stop is information, and the summary has no Rust Option noise.
+    assert!(err.lines().filter(|l| l.contains("boxtrack: stopped")).all(|l| l.contains("INFO")), "{err}");
+    assert!(!err.contains("Some(") && !err.contains("None"), "{err}");
+    assert!(err.contains("garbage bytes") && err.contains("CRC failures"), "{err}");
+}

@@ -3,8 +3,10 @@
 
 pub mod bench;
 pub mod check_config;
+pub mod doctor;
 pub mod envelope;
 pub mod fake_detector;
 pub mod replay;
+pub mod report;
 pub mod run;
 pub mod sim;

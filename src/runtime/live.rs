@@ -52,7 +52,7 @@ use crate::link::dialect::{self as apm, MavMessage, CAMERA_TRACKING_IMAGE_STATUS
 use crate::link::flavour::ModeRequest;
 use crate::link::messages;
 use crate::link::vehicle::StreamRates;
-use crate::tlog::records::Recorder;
+use crate::tlog::records::{counter_values, Recorder, COUNTERS};
 use crate::tlog::{TlogError, TlogWriter};
 
 /// Why `run` could not start or had to stop.
@@ -399,7 +399,15 @@ struct Live {
     records: Recorder,
     core: FlightCore,
     summary: Summary,
+    /// The counter records' last written values (`tlog::records::COUNTERS`).
+    counters_written: [u64; COUNTERS.len()],
+    /// Since when no autopilot is heard, and when that was last logged (core clock, s).
+    waiting_since: Option<f64>,
+    waiting_logged: Option<f64>,
 }
+
+/// "waiting for a HEARTBEAT" is logged this often (s).
+const WAITING_LOG_S: f64 = 5.0;
 
 impl Live {
     async fn open(cfg: RunConfig) -> Result<Live, RunError> {
@@ -430,6 +438,10 @@ impl Live {
             records: Recorder::new(clock.start_unix_us),
             core,
             summary: Summary { tlog_path, ..Summary::default() },
+            // Never a real value: the first tick records every counter, zeros included.
+            counters_written: [u64::MAX; COUNTERS.len()],
+            waiting_since: None,
+            waiting_logged: None,
             cfg,
         })
     }
@@ -451,8 +463,8 @@ impl Live {
                 "boxtrack DRY RUN: setpoints/modes NOT sent",
             ));
         }
-        tracing::info!(link = %self.cfg.link.url, dry_run = self.cfg.runtime.dry_run,
-            tlog = ?self.summary.tlog_path, "boxtrack run started");
+        let tlog = self.summary.tlog_path.as_ref().map_or("none".to_owned(), |p| p.display().to_string());
+        tracing::info!(link = %self.cfg.link.url, dry_run = self.cfg.runtime.dry_run, %tlog, "boxtrack run started");
         let clock = self.clock;
         loop {
             if std::mem::take(&mut self.link_failed) {
@@ -463,6 +475,7 @@ impl Live {
                 _ = &mut shutdown => break,
                 _ = tick.tick() => self.feed(Event::Tick, None).await?,
                 _ = heartbeat.tick() => {
+                    self.say_waiting();
                     self.send_heartbeat().await?;
                     self.tlog_tick().await?;
                 }
@@ -482,6 +495,7 @@ impl Live {
     }
 
     fn finish(&mut self) -> Result<Summary, RunError> {
+        self.record_counters();
         if let Some(mut w) = self.tlog.take() {
             if let Some(n) = w.poll_health() {
                 tracing::warn!("{n}");
@@ -828,8 +842,42 @@ impl Live {
         self.tlog_result(r);
     }
 
+    /// While no autopilot is heard, says so every `WAITING_LOG_S` (the log only: there is
+    /// nobody to send a STATUSTEXT to).
+    fn say_waiting(&mut self) {
+        if self.core.phase() != Phase::WaitingForLink {
+            self.waiting_since = None;
+            return;
+        }
+        let now = self.clock.now_s();
+        let since = *self.waiting_since.get_or_insert(now);
+        let due = self.waiting_logged.is_none_or(|t| now - t >= WAITING_LOG_S);
+        if due && now - since >= 1.0 {
+            self.waiting_logged = Some(now);
+            tracing::info!("waiting for a HEARTBEAT on {} ({:.0} s)", self.cfg.link.url, now - since);
+        }
+    }
+
+    /// The counters that changed since they were last recorded (drops per reason, link
+    /// garbage and CRC failures), as `NAMED_VALUE_INT` records.
+    fn record_counters(&mut self) {
+        if self.tlog.is_none() {
+            return;
+        }
+        let parser = self.link.rx.counters().parser;
+        let now = counter_values(&self.detections.counters().frames_dropped, parser.garbage_bytes, parser.crc_errors);
+        for i in 0..now.len() {
+            if now[i] != self.counters_written[i] {
+                self.counters_written[i] = now[i];
+                let m = self.records.counter(self.clock.now_us(), i, now[i]);
+                self.record_only(&m);
+            }
+        }
+    }
+
     /// The 1 Hz flush, and a STATUSTEXT when logging degrades, stops or resumes.
     async fn tlog_tick(&mut self) -> Result<(), RunError> {
+        self.record_counters();
         let Some(w) = &mut self.tlog else { return Ok(()) };
         let r = w.tick();
         let notice = w.poll_health();
@@ -858,6 +906,11 @@ fn create_tlog(path: &PathBuf, cfg: &crate::runtime::config::TlogConfig) -> Resu
     })
 }
 
+/// `123us`, or `-` when there is no value.
+fn us(v: Option<u32>) -> String {
+    v.map_or("-".to_owned(), |v| format!("{v}us"))
+}
+
 /// A compact one-line rendering of the summary for the log.
 struct SummaryLine<'a>(&'a Summary);
 
@@ -867,7 +920,9 @@ impl std::fmt::Debug for SummaryLine<'_> {
         write!(
             f,
             "in={} out={} setpoints={} proof_of_life={} dry={} modes={} hb={} rejected(sign={} foreign={} undecodable={}) \
-             det(datagrams={} dropped={} fused={} rejected={}) link(failures={} reopens={} other_address={} peer_moves={}) tlog(records={} errors={} lost={} foreign_skipped={}) latency(n={} p50={:?}us p99={:?}us max={:?}us)",
+             link(garbage_bytes={} crc={}) det(datagrams={} dropped={} fused={} rejected={}) \
+             link(failures={} reopens={} other_address={} peer_moves={}) tlog(records={} errors={} lost={} foreign_skipped={}) \
+             latency(n={} p50={} p99={} max={})",
             s.frames_in,
             s.frames_out,
             s.setpoints_sent,
@@ -878,6 +933,8 @@ impl std::fmt::Debug for SummaryLine<'_> {
             s.rejected_signing,
             s.rejected_foreign,
             s.undecodable,
+            s.link_garbage_bytes,
+            s.link_crc_errors,
             s.detection_datagrams,
             s.detection_dropped,
             s.boxes_fused,
@@ -891,9 +948,9 @@ impl std::fmt::Debug for SummaryLine<'_> {
             s.tlog_lost,
             s.tlog_foreign_skipped,
             s.latency.count(),
-            s.latency.quantile_us(0.5),
-            s.latency.quantile_us(0.99),
-            s.latency.max_us(),
+            us(s.latency.quantile_us(0.5)),
+            us(s.latency.quantile_us(0.99)),
+            us(s.latency.max_us()),
         )
     }
 }
