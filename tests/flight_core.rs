@@ -367,3 +367,30 @@ fn capture_times_follow_steps_of_the_wall_clock() {
     }
     assert!(accepted >= 6 * 49, "{accepted}");
 }
+
+#[test]
+fn an_ardupilot_copter_already_in_guided_at_start_is_not_taken_either() {
+    let mut h = Harness::new(CommandMode::Velocity);
+    let guided = MavMessage::HEARTBEAT(HEARTBEAT_DATA {
+        custom_mode: 4, // Copter GUIDED
+        mavtype: MavType::MAV_TYPE_QUADROTOR,
+        autopilot: MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA,
+        base_mode: MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED,
+        system_status: MavState::MAV_STATE_ACTIVE,
+        mavlink_version: 3,
+    });
+    h.ap(&guided);
+    h.ap(&home());
+    let mut sent = 0;
+    for _ in 0..100 {
+        h.t_us += TICK_US;
+        for m in telemetry(h.t_us, 10.0) {
+            sent += setpoints(&h.ap(&m)).len();
+        }
+        let f = car_frame(h.t_us);
+        sent += setpoints(&h.feed(Event::Detections(&f))).len();
+        sent += setpoints(&h.feed(Event::Tick)).len();
+    }
+    assert_eq!(h.core.engagement(), Engagement::Latched(Latch::StartedInGuided));
+    assert_eq!(sent, 0, "a setpoint in GUIDED would fly");
+}
