@@ -11,7 +11,7 @@ use std::path::PathBuf;
 use anyhow::Context;
 
 use crate::config::ConfigError;
-use crate::runtime::config::RunConfig;
+use crate::runtime::config::{Overrides, RunConfig};
 
 /// Arguments of `boxtrack check-config`.
 #[derive(Debug, clap::Args)]
@@ -53,4 +53,31 @@ pub fn load(path: &std::path::Path) -> anyhow::Result<RunConfig> {
     let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
     let what = path.display().to_string();
     RunConfig::from_toml(&text, &what).map_err(|e| anyhow::anyhow!("bad configuration {what}: {e}"))
+}
+
+/// The configuration file and the command-line values that override it, for the commands
+/// that talk to the autopilot (`run`, `doctor`).
+#[derive(Debug, clap::Args)]
+pub struct ConfigArgs {
+    /// The configuration file (TOML; `boxtrack check-config FILE` shows what it means).
+    #[arg(long)]
+    pub config: PathBuf,
+    /// MAVLink link (overrides `[link] url`): udpin:HOST:PORT, udpout:HOST:PORT,
+    /// tcpout:HOST:PORT, serial:DEVICE:BAUD.
+    #[arg(long)]
+    pub link: Option<String>,
+    /// Detector datagrams: udp:HOST:PORT to bind (overrides `[detection] bind`; use 127.0.0.1
+    /// unless the detector is remote).
+    #[arg(long)]
+    pub detections: Option<String>,
+}
+
+impl ConfigArgs {
+    /// The file's configuration with these values, `tlog` and `dry_run` applied over it.
+    pub fn load(&self, tlog: Option<PathBuf>, dry_run: bool) -> anyhow::Result<RunConfig> {
+        let mut cfg = load(&self.config)?;
+        let overrides = Overrides { link: self.link.clone(), detections: self.detections.clone(), tlog, dry_run };
+        cfg.apply(&overrides).map_err(|e| anyhow::anyhow!("bad command line: {e}"))?;
+        Ok(cfg)
+    }
 }

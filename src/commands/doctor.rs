@@ -7,7 +7,6 @@
 //! never: write a parameter (no PARAM_SET), send a setpoint or a mode command. The
 //! judgements are `crate::doctor`.
 
-use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
@@ -20,20 +19,13 @@ use crate::link::dialect::{MavMessage, PARAM_REQUEST_READ_DATA};
 use crate::link::flavour::Autopilot;
 use crate::link::messages;
 use crate::link::vehicle::StreamRates;
-use crate::runtime::config::{Overrides, RunConfig};
+use crate::runtime::config::RunConfig;
 
 /// Arguments of `boxtrack doctor`.
 #[derive(Debug, clap::Args)]
 pub struct Args {
-    /// The configuration file boxtrack will fly with.
-    #[arg(long)]
-    pub config: PathBuf,
-    /// MAVLink link (overrides `[link] url`).
-    #[arg(long)]
-    pub link: Option<String>,
-    /// Detector datagrams: udp:HOST:PORT to listen on (overrides `[detection] bind`).
-    #[arg(long)]
-    pub detections: Option<String>,
+    #[command(flatten)]
+    pub setup: super::check_config::ConfigArgs,
     /// Seconds to wait for the autopilot's first HEARTBEAT.
     #[arg(long, default_value_t = 10.0)]
     pub wait_s: f64,
@@ -49,9 +41,7 @@ pub struct Args {
 }
 
 pub fn main(args: Args) -> anyhow::Result<bool> {
-    let mut cfg = super::check_config::load(&args.config)?;
-    let overrides = Overrides { link: args.link.clone(), detections: args.detections.clone(), tlog: None, dry_run: false };
-    cfg.apply(&overrides).map_err(|e| anyhow::anyhow!("bad command line: {e}"))?;
+    let cfg = args.setup.load(None, false)?;
     let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().context("tokio runtime")?;
     let checks = rt.block_on(run(&cfg, &args))?;
     let failed = checks.iter().filter(|c| !c.ok).count();

@@ -7,20 +7,12 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 
-use crate::runtime::config::Overrides;
 
 /// Arguments of `boxtrack run`.
 #[derive(Debug, clap::Args)]
 pub struct Args {
-    /// The configuration file (TOML; `boxtrack check-config FILE` shows what it means).
-    #[arg(long)]
-    pub config: PathBuf,
-    /// MAVLink link: udpin:HOST:PORT, udpout:HOST:PORT, tcpout:HOST:PORT, serial:DEVICE:BAUD.
-    #[arg(long)]
-    pub link: Option<String>,
-    /// Detector datagrams: udp:HOST:PORT to bind (use 127.0.0.1 unless the detector is remote).
-    #[arg(long)]
-    pub detections: Option<String>,
+    #[command(flatten)]
+    pub setup: super::check_config::ConfigArgs,
     /// Write the tlog here (overrides `[tlog] path`).
     #[arg(long)]
     pub tlog: Option<PathBuf>,
@@ -31,9 +23,7 @@ pub struct Args {
 
 pub fn main(args: Args) -> anyhow::Result<()> {
     init_logging();
-    let mut cfg = super::check_config::load(&args.config)?;
-    let overrides = Overrides { link: args.link, detections: args.detections, tlog: args.tlog, dry_run: args.dry_run };
-    cfg.apply(&overrides).map_err(|e| anyhow::anyhow!("bad command line: {e}"))?;
+    let cfg = args.setup.load(args.tlog, args.dry_run)?;
     // Before the runtime and the tlog thread exist, so they inherit it.
     crate::runtime::realtime::apply_and_log(cfg.runtime.realtime_priority);
     let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().context("tokio runtime")?;
