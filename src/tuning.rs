@@ -36,11 +36,13 @@ pub const TUNING_KEYS: &[&str] = &[
     "estimator.feature_noise_rel",
     "estimator.vertical_accel_rel",
     "estimator.adaptive_q",
+    "estimator.adaptive_r",
     "estimator.sigma",
     // Gating, re-initialisation, coasting.
     "estimator.reinit_after_rejected",
     "estimator.coast_fuse_rc",
     "estimator.nis_gate_box",
+    "estimator.nis_inflate_max",
     "estimator.max_dt_s",
     "estimator.max_coast_s",
     "estimator.rates",

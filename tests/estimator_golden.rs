@@ -180,18 +180,22 @@ const TOL_DEFAULT: f64 = 1e-7;
 fn compare_default(cfg: EstimatorConfig, scene: SyntheticConfig, tag: &str) {
     let k = Intrinsics::default();
     let mut samples = stream(&scene, &k, &CameraMount::default());
-    // 16 frames of boxes 80 px off: the gate rejects them until the filter re-initialises
-    // from one, then rejects the true boxes after the burst until it re-initialises again.
+    // 16 frames of boxes 200 px off: beyond the inflation's reach, the gate rejects them until
+    // the filter re-initialises from one, then rejects the true boxes after the burst until it
+    // re-initialises again.
     for s in &mut samples[1300..1316] {
         if let Some(b) = s.bbox.as_mut() {
-            b.x0 += 80.0;
-            b.x1 += 80.0;
+            b.x0 += 200.0;
+            b.x1 += 200.0;
         }
     }
     let (input, rust) = record_replay(&cfg, &k, &CameraMount::default(), &samples).unwrap();
     let count = |f: u8| rust.iter().filter(|s| s.fusion == f).count();
     println!("{tag}: fusion counts none {} fused {} rejected {} reinit {}", count(0), count(1), count(2), count(3));
     assert!(count(0) > 50 && count(1) > 1500 && count(2) > 15 && count(3) >= 1, "dropouts, gating and re-initialisation must be covered");
+    let inflated = rust.iter().filter(|s| s.fusion == 1 && s.nis > cfg.nis_gate_box).count();
+    println!("{tag}: {inflated} boxes fused with an inflated R");
+    assert!(cfg.nis_inflate_max <= cfg.nis_gate_box || inflated > 5, "the inflated update must be covered ({inflated})");
     let q_moved = rust.iter().filter(|s| s.q.iter().zip(cfg.q0_diag.iter()).any(|(q, q0)| q != q0)).count();
     assert!(q_moved > 1000, "nis_scale must be active for most of the stream ({q_moved} steps)");
     let py = run_script("filterpy_default.py", &input, tag);

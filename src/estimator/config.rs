@@ -18,6 +18,8 @@ use serde::{Deserialize, Serialize};
 use crate::config::{ConfigError, Validate};
 use crate::geometry::Frame;
 
+pub use super::adaptive_r::AdaptiveRConfig;
+
 /// Which area channel the filter measures.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
 #[serde(rename_all = "lowercase")]
@@ -287,7 +289,9 @@ pub struct EstimatorConfig {
     pub frame: Frame,
     pub area_measurement: AreaMeasurement,
     pub r_area: AreaNoise,
-    /// Box-edge pixel noise σ_e (px) for `r_area = "edge_noise"`.
+    /// Box-edge pixel noise σ_e (px): with `adaptive_r` on, the prior of the online
+    /// estimate; the box centre's `r_diag[0..2]` and (`r_area = "edge_noise"`) the area's
+    /// variance scale with (σ̂_e / edge_noise_px)².
     pub edge_noise_px: f64,
     /// In the level frame, undo the camera's roll on the box's size before mapping it: a
     /// rolled camera's axis-aligned box encloses the rotated target and over-states its
@@ -320,10 +324,16 @@ pub struct EstimatorConfig {
     pub coast_fuse_rc: bool,
     pub sigma: SigmaConfig,
     pub adaptive_q: AdaptiveQConfig,
+    /// The detector's noise estimated online (`adaptive_r.rs`).
+    pub adaptive_r: AdaptiveRConfig,
     pub target: TargetConfig,
     /// NIS gate on the three box rows (χ², 3 dof); 11.345 is the 99% quantile. A box above it
     /// is rejected and only the camera position is fused.
     pub nis_gate_box: f64,
+    /// A box with an NIS above `nis_gate_box` but at most this is fused with its R inflated
+    /// until its NIS is the gate's (Chang 2014; `tracker::inflation_to_gate`); above it, it
+    /// is rejected. At or below `nis_gate_box`: the hard gate (the paper).
+    pub nis_inflate_max: f64,
     /// A step interval longer than this is not integrated: the filter resets and
     /// reinitialises from the next box (s).
     pub max_dt_s: f64,
@@ -399,8 +409,10 @@ impl Default for EstimatorConfig {
             coast_fuse_rc: false,
             sigma: SigmaConfig::default(),
             adaptive_q: AdaptiveQConfig::default(),
+            adaptive_r: AdaptiveRConfig::default(),
             target: TargetConfig::default(),
             nis_gate_box: 11.345,
+            nis_inflate_max: 100.0,
             max_dt_s: 0.5,
             max_coast_s: 10.0,
             rates: RateSource::PoseDelta,
@@ -428,6 +440,8 @@ impl EstimatorConfig {
         c.adaptive_q.ceil_rel = 100.0;
         c.coast_fuse_rc = true;
         c.reinit_after_rejected = 0;
+        c.adaptive_r.enabled = false;
+        c.nis_inflate_max = c.nis_gate_box;
         c
     }
 }
@@ -446,8 +460,10 @@ impl Validate for EstimatorConfig {
         ConfigError::non_negative(key, "vertical_accel_rel", self.vertical_accel_rel)?;
         self.sigma.validate(&ConfigError::key(key, "sigma"))?;
         self.adaptive_q.validate(&ConfigError::key(key, "adaptive_q"))?;
+        self.adaptive_r.validate(&ConfigError::key(key, "adaptive_r"))?;
         self.target.validate(&ConfigError::key(key, "target"))?;
         ConfigError::positive(key, "nis_gate_box", self.nis_gate_box)?;
+        ConfigError::positive(key, "nis_inflate_max", self.nis_inflate_max)?;
         ConfigError::positive(key, "max_dt_s", self.max_dt_s)?;
         ConfigError::positive(key, "max_coast_s", self.max_coast_s)?;
         ConfigError::positive(key, "velocity_confident_std_mps", self.velocity_confident_std_mps)?;

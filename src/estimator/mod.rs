@@ -5,7 +5,8 @@
 //! estimate (bad inputs are rejected with an error value, never a panic).
 //!
 //! Layout: `ukf` (generic, statically sized UKF), `target` (the paper's process and
-//! measurement models), `adaptive_q` (the windowed Q estimate), `config` (serde + validation),
+//! measurement models), `adaptive_q` (the windowed Q estimate), `adaptive_r` (the detector's
+//! edge noise from the boxes' second differences), `config` (serde + validation),
 //! `tracker` (`TargetEstimator`: time, frames, fusion decisions, resets, counters),
 //! `synthetic` (a deterministic stream of the paper's geometry for tests and benches).
 //!
@@ -32,6 +33,7 @@
 #![allow(clippy::neg_cmp_op_on_partial_ord)]
 
 pub mod adaptive_q;
+pub mod adaptive_r;
 pub mod config;
 pub mod synthetic;
 pub mod target;

@@ -15,7 +15,7 @@ use super::ResetReason;
 use super::synthetic::Sample;
 use super::{EstimatorConfig, Fusion, StateCovariance, StateVector, TargetEstimator};
 use crate::camera::Intrinsics;
-use crate::geometry::{CameraMount, Frame};
+use crate::geometry::{self, CameraMount, Frame};
 
 /// What the Rust filter produced at one step (after the first).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -153,7 +153,8 @@ pub fn record_replay(
     let a = &cfg.adaptive_q;
     let t = &cfg.target;
     let flag = |b: bool| if b { 1.0 } else { 0.0 };
-    let params: [(&str, f64); 30] = [
+    let r = &cfg.adaptive_r;
+    let params: [(&str, f64); 37] = [
         ("alpha", cfg.sigma.alpha),
         ("beta", cfg.sigma.beta),
         ("kappa", cfg.sigma.kappa),
@@ -184,6 +185,13 @@ pub fn record_replay(
         ("nis_gain", a.nis_gain),
         ("reinit_after_rejected", cfg.reinit_after_rejected as f64),
         ("coast_fuse_rc", flag(cfg.coast_fuse_rc)),
+        ("inflate_max", cfg.nis_inflate_max),
+        ("adaptive_r", flag(r.enabled)),
+        ("ar_prior_samples", r.prior_samples),
+        ("ar_memory_samples", r.memory_samples),
+        ("ar_max_gap_s", r.max_gap_s),
+        ("ar_floor_px", r.floor_px),
+        ("ar_clip_sigma", r.clip_sigma),
     ];
     let mut text = String::from("# boxtrack estimator trace v2\n");
     for (name, v) in params {
@@ -201,6 +209,11 @@ pub fn record_replay(
         if i == 0 {
             let _ = writeln!(text, "x0 {}", join(e.x.iter()));
             let _ = writeln!(text, "P0 {}", join(e.P.transpose().iter()));
+            // The first box, which the detector-noise estimate has already taken in.
+            if let Some(b) = s.bbox {
+                let R_ec = geometry::R_ec(cfg.frame, &s.vehicle, mount);
+                let _ = writeln!(text, "box0 {} {} {}", join(e.R_ne.matrix().transpose().iter()), join(R_ec.matrix().transpose().iter()), join(&[b.x0, b.y0, b.x1, b.y1]));
+            }
             continue;
         }
         let (fusion, nis) = match rep.fusion {

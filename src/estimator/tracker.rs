@@ -10,6 +10,7 @@ use nalgebra::{Matrix3, Rotation3, SMatrix, SVector, Vector3};
 use serde::Serialize;
 
 use super::adaptive_q::AdaptiveQ;
+use super::adaptive_r::EdgeNoise;
 use super::config::{AreaMeasurement, AreaNoise, EstimatorConfig, ProcessNoise, QMethod, RateSource, Shape};
 use super::idx::{POS, VEL, X1, X2, X3};
 use super::target::{
@@ -217,6 +218,8 @@ pub struct TargetEstimator {
     mount: CameraMount,
     ukf: Ukf<N_X, N_SIGMA>,
     adaptive: AdaptiveQ,
+    /// The detector's edge noise, estimated from the boxes (kept across resets).
+    noise: EdgeNoise,
     track: Option<Track>,
     counters: Counters,
 }
@@ -229,7 +232,8 @@ impl TargetEstimator {
         let ukf = Ukf::new(s.alpha, s.beta, s.kappa)
             .map_err(|e| ConfigError::new("estimator.sigma", e.to_string()))?;
         let adaptive = AdaptiveQ::new(cfg.adaptive_q, StateVector::from(cfg.q0_diag));
-        Ok(Self { cfg, intrinsics, mount, ukf, adaptive, track: None, counters: Counters::default() })
+        let noise = EdgeNoise::new(cfg.adaptive_r, cfg.edge_noise_px);
+        Ok(Self { cfg, intrinsics, mount, ukf, adaptive, noise, track: None, counters: Counters::default() })
     }
 
     pub fn config(&self) -> &EstimatorConfig {
@@ -250,10 +254,18 @@ impl TargetEstimator {
         self.track.map(|t| t.heading_rad)
     }
 
-    /// Drop the state (the next box reinitialises). Counters are kept.
+    /// The box-edge noise σ_e the filter uses now (px): the online estimate
+    /// (`adaptive_r`), or the configured one.
+    pub fn edge_noise_px(&self) -> f64 {
+        self.noise.sigma_px()
+    }
+
+    /// Drop the state (the next box reinitialises). Counters and the detector's noise
+    /// estimate are kept.
     pub fn reset(&mut self) {
         self.track = None;
         self.adaptive.reset();
+        self.noise.break_sequence();
     }
 
     /// Advance to `t_s` with the vehicle's pose at `t_s` and fuse `bbox` (real-camera pixels)
@@ -313,6 +325,12 @@ impl TargetEstimator {
             }
             m
         });
+        // The box's centre enters the noise estimate after its own R was set from the boxes
+        // before it.
+        if let Some(m) = &meas {
+            let i = &self.intrinsics;
+            self.noise.push(t_s, (m.z.x - i.cu) / i.fx, (m.z.y - i.cv) / i.fy, pose.kin.R_ne.matrix(), i.fx, i.fy);
+        }
         let Some(track) = self.track else {
             return Ok(self.start(pose, meas.as_ref(), None));
         };
@@ -475,20 +493,23 @@ impl TargetEstimator {
         let g = geometry::rotate_feature(&f, &R_ec)?;
         let (u, v) = self.intrinsics.to_pixels(g.x1, g.x2);
         let area_scale = g.area_px2 / f.area_px2;
+        let edge_var_px2 = self.noise.sigma_px().powi(2);
         let var_area = match self.cfg.r_area {
             AreaNoise::Fixed => self.cfg.r_diag[2],
             AreaNoise::EdgeNoise => {
                 let (w, h) = (b.width_px(), b.height_px());
-                2.0 * self.cfg.edge_noise_px.powi(2) * (w * w + h * h) * area_scale * area_scale
+                2.0 * edge_var_px2 * (w * w + h * h) * area_scale * area_scale
             }
         };
+        // The centre's configured variance is for the configured edge noise.
+        let centre_scale = edge_var_px2 / self.cfg.edge_noise_px.powi(2);
         let (z3, r3) = match self.cfg.area_measurement {
             AreaMeasurement::Area => (g.area_px2, var_area),
             AreaMeasurement::Sqrt => (g.area_px2.sqrt(), var_area / (4.0 * g.area_px2)),
         };
         let m = BoxMeasurement {
             z: Vector3::new(u, v, z3),
-            r_diag: Vector3::new(self.cfg.r_diag[0], self.cfg.r_diag[1], r3),
+            r_diag: Vector3::new(self.cfg.r_diag[0] * centre_scale, self.cfg.r_diag[1] * centre_scale, r3),
             area_px2: g.area_px2,
         };
         (m.z.iter().chain(m.r_diag.iter()).all(|v| v.is_finite()) && r3 > 0.0).then_some(m)
@@ -577,15 +598,23 @@ impl TargetEstimator {
             Some(m) => self.box_noise(track, pose, &pred.belief.x, m),
             None => Matrix3::from_diagonal(&Vector3::new(self.cfg.r_diag[0], self.cfg.r_diag[1], self.cfg.r_diag[2])),
         };
-        let mut R_full = SMatrix::<f64, Z_ROWS, Z_ROWS>::zeros();
-        R_full.fixed_view_mut::<3, 3>(0, 0).copy_from(&R_box);
-        R_full.fixed_view_mut::<3, 3>(3, 3).copy_from(&R_rc);
         let box_nis = match meas {
             Some(m) => Some(mp.rows(BOX_IDX).nis(&m.z, &R_box)?),
             None => None,
         };
+        // A box beyond the gate but within `nis_inflate_max` is fused with its R inflated
+        // until its NIS is the gate's (`inflation_to_gate`).
+        let inflation = match (meas, box_nis) {
+            (Some(m), Some(nis)) if nis > self.cfg.nis_gate_box && nis <= self.cfg.nis_inflate_max => {
+                inflation_to_gate(&mp.rows(BOX_IDX), &m.z, &R_box, nis, self.cfg.nis_gate_box)
+            }
+            _ => 1.0,
+        };
+        let mut R_full = SMatrix::<f64, Z_ROWS, Z_ROWS>::zeros();
+        R_full.fixed_view_mut::<3, 3>(0, 0).copy_from(&(R_box * inflation));
+        R_full.fixed_view_mut::<3, 3>(3, 3).copy_from(&R_rc);
         let (belief, fusion, delta_x, nu_box) = match (meas, box_nis) {
-            (Some(m), Some(nis)) if nis <= self.cfg.nis_gate_box => {
+            (Some(m), Some(nis)) if nis <= self.cfg.nis_gate_box.max(self.cfg.nis_inflate_max) => {
                 let z = SVector::<f64, Z_ROWS>::from([m.z.x, m.z.y, m.z.z, r_c.x, r_c.y, r_c.z]);
                 let c = self.ukf.correct(&pred.belief, &mp, &z, &R_full)?;
                 let nu_box = Vector3::new(c.innovation[0], c.innovation[1], c.innovation[2]);
@@ -830,6 +859,26 @@ impl TargetEstimator {
 }
 
 /// The larger standard deviation of the horizontal (north, east) velocity (m/s).
+/// The factor `λ ≥ 1` by which a box's R must grow for its NIS to come down to `gate`
+/// (Chang 2014, "Robust Kalman filtering based on Mahalanobis distance as outlier judging
+/// criterion"): `νᵀ (Pzz + λR)⁻¹ ν = gate`, by the fixed point `λ ← λ · NIS(λ)/gate`
+/// (exact in one step when Pzz ≪ λR, monotone otherwise). A box a little outside the gate —
+/// a burst of the box model's non-Gaussian error, the first boxes of a manoeuvre — then
+/// moves the state by at most what a box on the gate's edge would, instead of being thrown
+/// away; ten thrown away in a row re-initialise the track (a reset), which is what a hard
+/// gate did to a filter lagging a turn. Boxes far outside (`nis_inflate_max`) are still
+/// rejected: those are another object or a track that drifted in a blackout.
+fn inflation_to_gate(mp: &MeasurementPrediction<N_X, 3>, z: &Vector3<f64>, R: &Matrix3<f64>, nis: f64, gate: f64) -> f64 {
+    let mut lambda = nis / gate;
+    for _ in 0..6 {
+        match mp.nis(z, &(R * lambda)) {
+            Ok(n) if n > gate * 1.01 => lambda *= n / gate,
+            _ => break,
+        }
+    }
+    lambda
+}
+
 pub fn horizontal_velocity_std(P: &StateCovariance) -> f64 {
     let (a, b, d) = (P[(VEL, VEL)], P[(VEL, VEL + 1)], P[(VEL + 1, VEL + 1)]);
     (0.5 * (a + d) + (0.25 * (a - d) * (a - d) + b * b).sqrt()).max(0.0).sqrt()

@@ -17,6 +17,7 @@ IN (text; a keyword, then whitespace-separated floats):
       position (NED), Rec: real camera -> e, heading/heading_std: the box model's heading
       (NED yaw of the length axis) and its sigma (rad), box: the detector's box in the REAL
       camera's pixels, x0 y0 x1 y1 (nbox = 1; 0: no usable box)
+  box0 R1<9> Rec<9> box<4> the initialising box (its centre enters the detector-noise estimate)
   reinit x<9> P<81>        after a step at which the Rust filter re-initialised from the box
 OUT, one line per step:
   x<9> P<81> q<9> fusion nis Pprior_diag<9> z_box<3> r_box<3> reinit_check
@@ -47,8 +48,18 @@ the Rust:
   - R: u, v from rdiag; area fixed (rdiag[2]) or from edge noise 2 s^2 (w^2 + h^2) scaled
     like the area (sqrt: / 4a); box model: + J J^T heading_std^2, J the central difference
     (step 0.01 rad) of the box rows in the heading at the predicted mean
-  - the NIS gate on the three box rows; a rejected or missing box fuses r_c if
-    coast_fuse_rc, else nothing
+  - R's detector part from the ESTIMATED edge noise (adaptive_r.rs's definition): the box
+    centre as a NED ray R1 [x1, x2, 1]; over three consecutive boxes, all re-projected into
+    the newest box's e frame, the second divided difference D = (x2-x1)/h2 - (x1-x0)/h1 of u
+    and of v (both intervals <= max_gap_s), sample y = 2 D^2 / (1/h1^2 + (1/h1+1/h2)^2 +
+    1/h2^2); var += w (min(y, clip^2 var)/E[min(X^2, clip^2)] - var), w = max(1/(prior+n),
+    1/memory), X ~ N(0,1) (math.erf); sigma = max(sqrt(var), floor); u, v variances
+    rdiag * sigma^2 / edge_noise_px^2, the area's from sigma. A box's R uses the estimate
+    from the boxes before it.
+  - the NIS gate on the three box rows; a box with gate < NIS <= inflate_max is fused with
+    its R scaled by lambda, NIS(lambda) = gate by lambda <- lambda NIS(lambda)/gate from
+    NIS/gate (at most 6 times, stopping within 1 %) (Chang 2014); a rejected or missing box
+    fuses r_c if coast_fuse_rc, else nothing
   - re-initialisation: after `reinit_after_rejected` rejected boxes in a row
 Held fixed (taken from the trace, no independent reference): the camera motion and frames
 (R0, w, vc, R1, rc, Rec), the box model's heading and its sigma (tracker heuristics), the
@@ -94,6 +105,49 @@ def read_trace(path):
     return cfg, rec, steps
 
 
+class EdgeNoise:
+    """The detector's edge noise from the boxes' second differences (see the module doc)."""
+
+    def __init__(self, c):
+        self.on = c["adaptive_r"] == 1.0
+        self.var = c["edge_noise_px"] ** 2
+        self.n = 0
+        self.last = []
+        self.prior, self.memory = c["ar_prior_samples"], c["ar_memory_samples"]
+        self.max_gap, self.floor, k = c["ar_max_gap_s"], c["ar_floor_px"], c["ar_clip_sigma"]
+        self.clip2 = k * k
+        self.clip_mean = math.erf(k / math.sqrt(2.0)) - 2.0 * k * math.exp(-0.5 * k * k) / math.sqrt(2.0 * math.pi) + k * k * math.erfc(k / math.sqrt(2.0))
+
+    def sigma(self):
+        return max(math.sqrt(self.var), self.floor) if self.on else math.sqrt(self.var)
+
+    def push(self, t, x1, x2, R1, fx, fy):
+        if not self.on:
+            return
+        ray = R1 @ np.array([x1, x2, 1.0])
+        if len(self.last) == 2:
+            (ta, ra), (tb, rb) = self.last
+            h1, h2 = tb - ta, t - tb
+            if 0.0 < h1 <= self.max_gap and 0.0 < h2 <= self.max_gap:
+                pts = [R1.T @ r for r in (ra, rb, ray)]
+                if all(p[2] > 1e-6 for p in pts):
+                    coef = 1.0 / h1 ** 2 + (1.0 / h1 + 1.0 / h2) ** 2 + 1.0 / h2 ** 2
+                    for axis, f in ((0, fx), (1, fy)):
+                        a, b, cc = (f * p[axis] / p[2] for p in pts)
+                        d = (cc - b) / h2 - (b - a) / h1
+                        self.take(2.0 * d * d / coef)
+        if self.last and t > self.last[-1][0]:
+            self.last = [self.last[-1], (t, ray)]
+        else:
+            self.last = [(t, ray)]
+
+    def take(self, y):
+        w = max(1.0 / (self.prior + self.n), 1.0 / self.memory)
+        y = min(y, self.clip2 * self.var) / self.clip_mean
+        self.var += w * (y - self.var)
+        self.n += 1
+
+
 class Model:
     def __init__(self, c, rdiag):
         self.c = c
@@ -108,7 +162,7 @@ class Model:
         self.corners_t = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]) * 0.5 * self.dims
 
     # --- the measured box ------------------------------------------------------------
-    def measured_box(self, b, R_ec):
+    def measured_box(self, b, R_ec, sigma_px):
         """The detector's box (real camera px) as the filter measures it in e: (z, r_diag)."""
         c = self.c
         w, h = b[2] - b[0], b[3] - b[1]
@@ -129,14 +183,16 @@ class Model:
         area = area_img / q[2] ** 3
         u, v = self.fx * q[0] / q[2] + self.cu, self.fy * q[1] / q[2] + self.cv
         if c["edge_noise_r"] == 1.0:
-            var_a = 2.0 * c["edge_noise_px"] ** 2 * (w * w + h * h) * (area / area_img) ** 2
+            var_a = 2.0 * sigma_px ** 2 * (w * w + h * h) * (area / area_img) ** 2
         else:
             var_a = self.rdiag[2]
         if self.sqrt_area:
             z3, r3 = math.sqrt(area), var_a / (4.0 * area)
         else:
             z3, r3 = area, var_a
-        return np.array([u, v, z3]), np.array([self.rdiag[0], self.rdiag[1], r3]), area
+        centre = sigma_px ** 2 / c["edge_noise_px"] ** 2
+        e_frame = (q[0] / q[2], q[1] / q[2])
+        return np.array([u, v, z3]), np.array([self.rdiag[0] * centre, self.rdiag[1] * centre, r3]), area, e_frame
 
     # --- h ---------------------------------------------------------------------------
     def box_rows(self, x, geo):
@@ -182,6 +238,13 @@ class Replay:
         self.ukf.P = rec["P0"].reshape(9, 9).copy()
         self.ln_s, self.nis_ratio, self.nis_b_pow, self.nis_entered = 0.0, 1.0, 1.0, 0
         self.rejected_in_row = 0
+        self.noise = EdgeNoise(c)
+        self.t = 0.0
+        if "box0" in rec:
+            b0 = rec["box0"]
+            m0 = self.model.measured_box(b0[18:22], b0[9:18].reshape(3, 3), self.noise.sigma())
+            if m0 is not None:
+                self.noise.push(0.0, *m0[3], b0[0:9].reshape(3, 3), self.model.fx, self.model.fy)
 
     def q_ref(self):
         return self.q0 * math.exp(self.ln_s) if self.c["nis_scale"] == 1.0 else self.q0.copy()
@@ -251,7 +314,10 @@ class Replay:
         R0, w, vc = s[1:10].reshape(3, 3), s[10:13], s[13:16]
         R1, rc, R_ec = s[16:25].reshape(3, 3), s[25:28], s[28:37].reshape(3, 3)
         heading, heading_std = s[37], s[38]
-        meas = model.measured_box(s[40:44], R_ec) if int(s[39]) == 1 else None
+        self.t += dt
+        meas = model.measured_box(s[40:44], R_ec, self.noise.sigma()) if int(s[39]) == 1 else None
+        if meas is not None:
+            self.noise.push(self.t, *meas[3], R1, model.fx, model.fy)
 
         q = self.q_ref()
         ukf.Q = self.process_noise(ukf.x, R0, q, dt)
@@ -261,7 +327,7 @@ class Replay:
         geo = model.geometry(heading, R1, R_ec) if model.box_shape else None
         fusion, nis, z_box, r_det, check = 0, NAN, np.full(3, NAN), np.full(3, NAN), NAN
         if meas is not None:
-            z_box, r_det, area = meas
+            z_box, r_det, area, _ = meas
             R_box = self.box_noise((R1, R_ec), r_det, heading, heading_std)
             R6 = np.zeros((6, 6))
             R6[0:3, 0:3] = R_box
@@ -270,7 +336,19 @@ class Replay:
             zp, S = unscented_transform(sig_h, ukf.Wm, ukf.Wc, R6)
             y = z_box - zp[:3]
             nis = float(y @ np.linalg.solve(S[:3, :3], y))
-            fusion = 1 if nis <= c["gate"] else 2
+            gate = c["gate"]
+            fusion = 1 if nis <= max(gate, c["inflate_max"]) else 2
+            if fusion == 1 and nis > gate:
+                # Chang (2014): R grows until the NIS is the gate's.
+                Pzz = S[:3, :3] - R_box
+                lam = nis / gate
+                for _ in range(6):
+                    n = float(y @ np.linalg.solve(Pzz + R_box * lam, y))
+                    if n > gate * 1.01:
+                        lam *= n / gate
+                    else:
+                        break
+                R6[0:3, 0:3] = R_box * lam
         if fusion == 1:
             ukf.update(np.concatenate([z_box, rc]), R=R6, hx=model.h6, geo=geo, R1=R1)
             self.rejected_in_row = 0
