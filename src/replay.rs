@@ -222,6 +222,12 @@ impl<'a> Replayer<'a> {
         }
         if self.peer == Some((header.system_id, header.component_id)) {
             self.tracker.handle(unix_us_to_s(rec.t_unix_us), &msg);
+            // As the flight core does: home is the ground the size estimate measures against.
+            if let MavMessage::HOME_POSITION(h) = &msg {
+                if [h.x, h.y, h.z].iter().all(|v| v.is_finite()) {
+                    self.target.set_ground_d(Some(h.z as f64));
+                }
+            }
         }
     }
 

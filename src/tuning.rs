@@ -52,6 +52,7 @@ pub const TUNING_KEYS: &[&str] = &[
     "estimator.init_velocity_std_mps",
     // The target model's shape and heading heuristics (its size is the user's).
     "estimator.target.shape",
+    "estimator.size",
     "estimator.target.heading_min_speed_mps",
     "estimator.target.heading_baseline_m",
     "estimator.target.heading_std_deg",

@@ -19,6 +19,7 @@ use crate::config::{ConfigError, Validate};
 use crate::geometry::Frame;
 
 pub use super::adaptive_r::AdaptiveRConfig;
+pub use super::size::SizeConfig;
 
 /// Which area channel the filter measures.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
@@ -327,6 +328,9 @@ pub struct EstimatorConfig {
     /// The detector's noise estimated online (`adaptive_r.rs`).
     pub adaptive_r: AdaptiveRConfig,
     pub target: TargetConfig,
+    /// The target's size scaled online from the ground it stands on (`size.rs`; box model
+    /// only, and only once a home position gives the ground).
+    pub size: SizeConfig,
     /// NIS gate on the three box rows (χ², 3 dof); 11.345 is the 99% quantile. A box above it
     /// is rejected and only the camera position is fused.
     pub nis_gate_box: f64,
@@ -411,6 +415,7 @@ impl Default for EstimatorConfig {
             adaptive_q: AdaptiveQConfig::default(),
             adaptive_r: AdaptiveRConfig::default(),
             target: TargetConfig::default(),
+            size: SizeConfig::default(),
             nis_gate_box: 11.345,
             nis_inflate_max: 100.0,
             max_dt_s: 0.5,
@@ -442,6 +447,7 @@ impl EstimatorConfig {
         c.reinit_after_rejected = 0;
         c.adaptive_r.enabled = false;
         c.nis_inflate_max = c.nis_gate_box;
+        c.size.enabled = false;
         c
     }
 }
@@ -462,6 +468,7 @@ impl Validate for EstimatorConfig {
         self.adaptive_q.validate(&ConfigError::key(key, "adaptive_q"))?;
         self.adaptive_r.validate(&ConfigError::key(key, "adaptive_r"))?;
         self.target.validate(&ConfigError::key(key, "target"))?;
+        self.size.validate(&ConfigError::key(key, "size"))?;
         ConfigError::positive(key, "nis_gate_box", self.nis_gate_box)?;
         ConfigError::positive(key, "nis_inflate_max", self.nis_inflate_max)?;
         ConfigError::positive(key, "max_dt_s", self.max_dt_s)?;

@@ -6,7 +6,8 @@
 //!
 //! Layout: `ukf` (generic, statically sized UKF), `target` (the paper's process and
 //! measurement models), `adaptive_q` (the windowed Q estimate), `adaptive_r` (the detector's
-//! edge noise from the boxes' second differences), `config` (serde + validation),
+//! edge noise from the boxes' second differences), `size` (the target's size from the ground
+//! it stands on), `config` (serde + validation),
 //! `tracker` (`TargetEstimator`: time, frames, fusion decisions, resets, counters),
 //! `synthetic` (a deterministic stream of the paper's geometry for tests and benches).
 //!
@@ -35,6 +36,7 @@
 pub mod adaptive_q;
 pub mod adaptive_r;
 pub mod config;
+pub mod size;
 pub mod synthetic;
 pub mod target;
 pub mod trace;

@@ -11,6 +11,8 @@ use serde::Serialize;
 
 use super::adaptive_q::AdaptiveQ;
 use super::adaptive_r::EdgeNoise;
+use super::config::TargetConfig;
+use super::size::{GroundView, SizeScale};
 use super::config::{AreaMeasurement, AreaNoise, EstimatorConfig, ProcessNoise, QMethod, RateSource, Shape};
 use super::idx::{POS, VEL, X1, X2, X3};
 use super::target::{
@@ -220,6 +222,11 @@ pub struct TargetEstimator {
     adaptive: AdaptiveQ,
     /// The detector's edge noise, estimated from the boxes (kept across resets).
     noise: EdgeNoise,
+    /// The target's size relative to the configured one (kept across resets: the same
+    /// target is likeliest found again).
+    size: SizeScale,
+    /// The ground's down coordinate (NED, m), once known.
+    ground_d_m: Option<f64>,
     track: Option<Track>,
     counters: Counters,
 }
@@ -233,7 +240,8 @@ impl TargetEstimator {
             .map_err(|e| ConfigError::new("estimator.sigma", e.to_string()))?;
         let adaptive = AdaptiveQ::new(cfg.adaptive_q, StateVector::from(cfg.q0_diag));
         let noise = EdgeNoise::new(cfg.adaptive_r, cfg.edge_noise_px);
-        Ok(Self { cfg, intrinsics, mount, ukf, adaptive, noise, track: None, counters: Counters::default() })
+        let size = SizeScale::new(cfg.size);
+        Ok(Self { cfg, intrinsics, mount, ukf, adaptive, noise, size, ground_d_m: None, track: None, counters: Counters::default() })
     }
 
     pub fn config(&self) -> &EstimatorConfig {
@@ -258,6 +266,24 @@ impl TargetEstimator {
     /// (`adaptive_r`), or the configured one.
     pub fn edge_noise_px(&self) -> f64 {
         self.noise.sigma_px()
+    }
+
+    /// The ground's down coordinate (NED, m; the home position's), or `None`: what the size
+    /// estimate (`size.rs`) measures against. Non-finite values are ignored.
+    pub fn set_ground_d(&mut self, ground_d_m: Option<f64>) {
+        self.ground_d_m = ground_d_m.filter(|g| g.is_finite());
+    }
+
+    /// The online scale of the configured target size (`size.rs`).
+    pub fn size_scale(&self) -> f64 {
+        self.size.scale()
+    }
+
+    /// The target's size in use: the configured one scaled by the online estimate.
+    pub fn target_model(&self) -> TargetConfig {
+        let k = self.size.scale();
+        let t = self.cfg.target;
+        TargetConfig { length_m: t.length_m * k, width_m: t.width_m * k, height_m: t.height_m * k, ..t }
     }
 
     /// Drop the state (the next box reinitialises). Counters and the detector's noise
@@ -349,7 +375,13 @@ impl TargetEstimator {
                 let k = self.cfg.reinit_after_rejected;
                 match meas {
                     Some(m) if k > 0 && adv.track.rejected_in_row >= k => Ok(self.reinit_from_box(&adv, &pose, &m)),
-                    _ => Ok(self.commit(adv, dt_s)),
+                    _ => {
+                        let report = self.commit(adv, dt_s);
+                        if matches!(report.fusion, Fusion::Fused { .. }) {
+                            self.update_size(t_s);
+                        }
+                        Ok(report)
+                    }
                 }
             }
             Err(e) => {
@@ -405,6 +437,20 @@ impl TargetEstimator {
         R
     }
 
+    /// After a fused box: the size estimate takes in where the filter's target stands
+    /// relative to the ground (box model, ground known).
+    fn update_size(&mut self, t_s: f64) {
+        let (Some(ground_d_m), Some(t), Shape::Box) = (self.ground_d_m, &self.track, self.cfg.target.shape) else { return };
+        let view = GroundView {
+            ground_d_m,
+            camera_d_m: t.pose.kin.r_c_ned_m.z,
+            target_d_m: t.belief.x[POS + 2],
+            target_d_var_m2: t.belief.P[(POS + 2, POS + 2)],
+            height_m: self.target_model().height_m,
+        };
+        self.size.update(t_s, &view);
+    }
+
     /// The box model heading's standard deviation (rad).
     fn heading_std_rad(&self, track: &Track) -> f64 {
         track.heading_std_rad
@@ -426,7 +472,7 @@ impl TargetEstimator {
                 let ray = r_ref - r_c;
                 let horizontal = Vector3::new(ray.x, ray.y, 0.0);
                 let n = horizontal.norm();
-                if n > 1e-6 { r_ref + horizontal * (0.5 * self.cfg.target.width_m / n) } else { r_ref }
+                if n > 1e-6 { r_ref + horizontal * (0.5 * self.target_model().width_m / n) } else { r_ref }
             }
         };
         let P = t.belief.P;
@@ -517,7 +563,7 @@ impl TargetEstimator {
 
     fn context(&self, pose: &Pose, heading_rad: f64) -> MeasurementContext {
         let R_ne = pose.kin.R_ne.matrix();
-        let shape = ShapeGeometry::new(&self.cfg.target, heading_rad, R_ne, pose.R_ec.matrix());
+        let shape = ShapeGeometry::new(&self.target_model(), heading_rad, R_ne, pose.R_ec.matrix());
         context(&self.intrinsics, R_ne, self.cfg.area_measurement, self.cfg.x3_min_per_m, shape)
     }
 
@@ -741,7 +787,7 @@ impl TargetEstimator {
     /// the features' through the Jacobian (so `r_c = r_q − R p` holds from the start).
     fn initial_track(&self, pose: &Pose, m: &BoxMeasurement) -> Option<Track> {
         let R_ne = pose.kin.R_ne;
-        let flat_area = self.cfg.target.side_area_m2();
+        let flat_area = self.target_model().side_area_m2();
         // The box model's heading before any velocity: the long side faces the camera.
         let guess = initial_features(&self.context(pose, 0.0), m, flat_area);
         let heading_rad = facing_heading(&(R_ne * Vector3::new(guess.x, guess.y, 1.0)));

@@ -371,6 +371,8 @@ impl FlightCore {
                 let r = Vector3::new(h.x as f64, h.y as f64, h.z as f64);
                 if r.iter().all(|v| v.is_finite()) {
                     self.home_ned_m = Some(r);
+                    // Home is on the ground: the target stands at its height (flat ground).
+                    self.target.set_ground_d(Some(r.z));
                 }
             }
             _ => {}

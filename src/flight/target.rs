@@ -113,6 +113,14 @@ impl TargetTrack {
         self.shadow.as_ref().and_then(|s| s.estimate()).or_else(|| self.estimator.estimate())
     }
 
+    /// The ground's down coordinate (NED, m; home's), for the estimator's size estimate.
+    pub fn set_ground_d(&mut self, ground_d_m: Option<f64>) {
+        self.estimator.set_ground_d(ground_d_m);
+        if let Some(s) = &mut self.shadow {
+            s.set_ground_d(ground_d_m);
+        }
+    }
+
     /// Forgets the target (the next box initialises afresh).
     pub fn reset(&mut self) {
         self.estimator.reset();

@@ -81,6 +81,10 @@ pub struct Sample {
     pub d_des_m: f64,
     /// Process-noise diagonal in use (velocity axes), for the record.
     pub q_vel: Option<f64>,
+    /// The detector's edge noise the estimator uses (px, its online estimate).
+    pub edge_noise_px: f64,
+    /// The estimator's online scale of the configured target size.
+    pub size_scale: f64,
 }
 
 impl Sample {

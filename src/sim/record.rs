@@ -45,6 +45,8 @@ pub const CSV_COLUMNS: &[&str] = &[
     "nees",
     "nis",
     "q_vel",
+    "edge_noise_px",
+    "size_scale",
 ];
 
 fn opt(v: Option<f64>) -> String {
@@ -93,6 +95,8 @@ pub fn csv(samples: &[Sample]) -> String {
             opt(x.nees),
             opt(x.nis.map(|n| n.0)),
             opt(x.q_vel),
+            format!("{:.4}", x.edge_noise_px),
+            format!("{:.5}", x.size_scale),
         ];
         let _ = writeln!(s, "{}", fields.join(","));
     }

@@ -1,0 +1,201 @@
+//! The target's size, estimated online from the ground it stands on.
+//!
+//! Owns: the scale `k` of the target's size relative to the configured one (length, width
+//! and height together) and its uncertainty. Must never: change faster than
+//! `max_step_rel` per sample, leave `[1/max_scale, max_scale]`, or act without a ground
+//! height (no home position: the configured size stays).
+//!
+//! # Why it works
+//! One box cannot tell a big car far away from a small one near: the image of the scene
+//! scaled about the camera by any factor is the same. The filter, told a size `1/k` of the
+//! truth, converges to exactly that scaled scene — except that the scaled target no longer
+//! stands on the ground. Its bottom (the state's centre plus half the height in use) lies
+//! `(g − z_c)/k` below the camera instead of `g − z_c`, where `g − z_c` is the camera's
+//! height above the ground (NED down, from the home position: flat ground is assumed). So
+//! one sample of the remaining scale error is
+//!
+//! `y = ln[(g − z_c) / (ẑ_q + H/2 − z_c)]`,
+//!
+//! whatever the camera's tilt and the target's heading, with variance
+//! `P_zz / (ẑ_q + H/2 − z_c)² + (σ_terrain / (g − z_c))²` (the filter's vertical
+//! uncertainty, and ground that is not flat). A scalar Kalman filter on `ln k` takes the
+//! samples; a rescaled size then makes the paper's area channel give the right range.
+//!
+//! Where it is informative (the documented threshold): the camera at least
+//! `min_height_m` above the ground, and the filter's bottom at least a tenth of that below
+//! the camera. A camera at the target's height sees the ground edge-on: nothing is learned
+//! and the configured size stays. Where the area channel and the ground disagree for a
+//! reason other than size (the box model seen from far above), the same correction takes
+//! the range to the ground's: `k` is then an effective size, and the range is what flies.
+
+use serde::{Deserialize, Serialize};
+
+use crate::config::{ConfigError, Validate};
+
+/// `[estimator.size]`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SizeConfig {
+    pub enabled: bool,
+    /// Standard deviation of the ground's height under the target relative to home (m).
+    pub terrain_std_m: f64,
+    /// Least camera height above the ground for a sample (m).
+    pub min_height_m: f64,
+    /// Least time between samples (s): the filter's state is smooth, so samples close in
+    /// time are one sample, and the area channel needs a few boxes to follow a new size.
+    pub sample_interval_s: f64,
+    /// Largest change of `k` per sample (relative).
+    pub max_step_rel: f64,
+    /// Standard deviation of the configured size (relative): the prior of `ln k`.
+    pub prior_std_rel: f64,
+    /// `k` stays within `[1/max_scale, max_scale]`.
+    pub max_scale: f64,
+    /// Least standard deviation of `ln k` kept (relative): the samples are not independent
+    /// (the filter's state is smooth, the ground the same), so the filter on `ln k` must not
+    /// believe it knows the size better than this, or it stops following.
+    pub min_std_rel: f64,
+}
+
+impl Default for SizeConfig {
+    fn default() -> Self {
+        Self { enabled: true, terrain_std_m: 0.1, min_height_m: 0.5, sample_interval_s: 0.5, max_step_rel: 0.05, prior_std_rel: 0.3, max_scale: 2.0, min_std_rel: 0.03 }
+    }
+}
+
+impl Validate for SizeConfig {
+    fn validate(&self, key: &str) -> Result<(), ConfigError> {
+        ConfigError::non_negative(key, "terrain_std_m", self.terrain_std_m)?;
+        ConfigError::positive(key, "min_height_m", self.min_height_m)?;
+        ConfigError::non_negative(key, "sample_interval_s", self.sample_interval_s)?;
+        ConfigError::in_range(key, "max_step_rel", self.max_step_rel, 1e-6, 1.0)?;
+        ConfigError::in_range(key, "prior_std_rel", self.prior_std_rel, 1e-6, 10.0)?;
+        ConfigError::in_range(key, "max_scale", self.max_scale, 1.0, 100.0)?;
+        ConfigError::in_range(key, "min_std_rel", self.min_std_rel, 0.0, self.prior_std_rel)
+    }
+}
+
+/// What one sample needs, all NED down (m).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct GroundView {
+    /// The ground's down coordinate (home's).
+    pub ground_d_m: f64,
+    /// The camera's.
+    pub camera_d_m: f64,
+    /// The filter's target centre and its variance (m²).
+    pub target_d_m: f64,
+    pub target_d_var_m2: f64,
+    /// The target height in use (m).
+    pub height_m: f64,
+}
+
+/// The online size scale.
+#[derive(Debug, Clone, Copy)]
+pub struct SizeScale {
+    cfg: SizeConfig,
+    ln_k: f64,
+    var: f64,
+    t_last_s: Option<f64>,
+    samples: u64,
+}
+
+impl SizeScale {
+    pub fn new(cfg: SizeConfig) -> Self {
+        Self { cfg, ln_k: 0.0, var: cfg.prior_std_rel * cfg.prior_std_rel, t_last_s: None, samples: 0 }
+    }
+
+    /// The scale of the configured size in use.
+    pub fn scale(&self) -> f64 {
+        self.ln_k.exp()
+    }
+
+    pub fn samples(&self) -> u64 {
+        self.samples
+    }
+
+    /// The sample `(y, var_y)` a view gives, if the geometry is informative.
+    pub fn sample(&self, g: &GroundView) -> Option<(f64, f64)> {
+        let height_m = g.ground_d_m - g.camera_d_m;
+        let bottom_m = g.target_d_m + 0.5 * g.height_m - g.camera_d_m;
+        let finite = [height_m, bottom_m, g.target_d_var_m2].iter().all(|v| v.is_finite());
+        if !(finite && height_m >= self.cfg.min_height_m && bottom_m >= 0.1 * height_m && g.target_d_var_m2 >= 0.0) {
+            return None;
+        }
+        let y = (height_m / bottom_m).ln();
+        let var_y = g.target_d_var_m2 / (bottom_m * bottom_m) + (self.cfg.terrain_std_m / height_m).powi(2);
+        Some((y, var_y))
+    }
+
+    /// Takes in the view at `t_s` (after a fused box), at most once per `sample_interval_s`.
+    pub fn update(&mut self, t_s: f64, g: &GroundView) {
+        if !self.cfg.enabled || self.t_last_s.is_some_and(|t| t_s - t < self.cfg.sample_interval_s) {
+            return;
+        }
+        let Some((y, var_y)) = self.sample(g) else { return };
+        self.t_last_s = Some(t_s);
+        let gain = self.var / (self.var + var_y.max(1e-12));
+        let step_max = self.cfg.max_step_rel.ln_1p();
+        let bound = self.cfg.max_scale.ln();
+        self.ln_k = (self.ln_k + (gain * y).clamp(-step_max, step_max)).clamp(-bound, bound);
+        self.var = (self.var * (1.0 - gain)).max(self.cfg.min_std_rel * self.cfg.min_std_rel);
+        self.samples += 1;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A camera `h` m above flat ground sees a target `k` times the configured size; the
+    /// filter (told the configured size) converges to the scaled scene, as the module doc
+    /// says: every length from the camera divided by the remaining scale error.
+    fn view(k_true: f64, k_used: f64, h: f64, var: f64) -> GroundView {
+        let (g, z_c, height) = (0.0, -h, 1.5);
+        let true_centre = g - 0.5 * k_true * height;
+        let r = k_true / k_used;
+        GroundView { ground_d_m: g, camera_d_m: z_c, target_d_m: z_c + (true_centre - z_c) / r, target_d_var_m2: var, height_m: k_used * height }
+    }
+
+    #[test]
+    fn the_sample_is_the_remaining_scale_error_for_any_height() {
+        let s = SizeScale::new(SizeConfig::default());
+        for (k, h) in [(0.7, 1.0), (1.3, 1.0), (0.7, 20.0), (1.0, 6.0)] {
+            let (y, _) = s.sample(&view(k, 1.0, h, 0.0)).unwrap();
+            assert!((y - k.ln()).abs() < 1e-12, "k {k} h {h}: {y}");
+        }
+    }
+
+    #[test]
+    fn converges_to_the_true_size_and_stops_there() {
+        for k_true in [0.7, 1.3] {
+            let mut s = SizeScale::new(SizeConfig::default());
+            for i in 0..60 {
+                s.update(i as f64 * 0.5, &view(k_true, s.scale(), 1.0, 1e-4));
+            }
+            assert!((s.scale() / k_true - 1.0).abs() < 0.01, "{k_true}: {}", s.scale());
+        }
+    }
+
+    #[test]
+    fn an_uninformative_view_changes_nothing() {
+        let mut s = SizeScale::new(SizeConfig::default());
+        // The camera at ground level, the filter's bottom above the camera, no ground.
+        for v in [view(0.7, 1.0, 0.2, 1e-4), GroundView { target_d_m: -5.0, ..view(0.7, 1.0, 1.0, 1e-4) }, GroundView { ground_d_m: f64::NAN, ..view(0.7, 1.0, 1.0, 1e-4) }] {
+            s.update(0.0, &v);
+        }
+        assert_eq!((s.scale(), s.samples()), (1.0, 0));
+        let mut off = SizeScale::new(SizeConfig { enabled: false, ..SizeConfig::default() });
+        off.update(0.0, &view(0.7, 1.0, 1.0, 1e-4));
+        assert_eq!(off.scale(), 1.0);
+    }
+
+    #[test]
+    fn steps_are_bounded_and_so_is_the_scale() {
+        let mut s = SizeScale::new(SizeConfig::default());
+        s.update(0.0, &view(0.3, 1.0, 1.0, 1e-4));
+        assert!((s.scale() - 1.0 / 1.05).abs() < 1e-12, "{}", s.scale());
+        for i in 1..200 {
+            s.update(i as f64, &view(0.3, s.scale(), 1.0, 1e-4));
+        }
+        assert!((s.scale() - 0.5).abs() < 1e-12, "{}", s.scale());
+    }
+}
