@@ -7,7 +7,7 @@
 use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
 
-use crate::config::{ConfigError, Validate};
+use crate::config::{ConfigError, ConfigErrors, Validate};
 use crate::geometry::{CameraMount, ImageFeature};
 
 /// Pinhole intrinsics and image size. Defaults are the paper's: K = [[381.36, 0, 320.5],
@@ -36,15 +36,14 @@ impl Default for Intrinsics {
 }
 
 impl Validate for Intrinsics {
-    fn validate(&self, key: &str) -> Result<(), ConfigError> {
-        ConfigError::positive(key, "fx", self.fx)?;
-        ConfigError::positive(key, "fy", self.fy)?;
-        ConfigError::finite(key, "cu", self.cu)?;
-        ConfigError::finite(key, "cv", self.cv)?;
+    fn check(&self, key: &str, errors: &mut ConfigErrors) {
+        errors.check(ConfigError::positive(key, "fx", self.fx));
+        errors.check(ConfigError::positive(key, "fy", self.fy));
+        errors.check(ConfigError::finite(key, "cu", self.cu));
+        errors.check(ConfigError::finite(key, "cv", self.cv));
         if self.width_px == 0 || self.height_px == 0 {
-            return Err(ConfigError::new(format!("{key}.width_px"), "image size must be non-zero"));
+            errors.push(ConfigError::new(format!("{key}.width_px"), "image size must be non-zero"));
         }
-        Ok(())
     }
 }
 
@@ -144,12 +143,11 @@ pub struct MountConfig {
 }
 
 impl Validate for MountConfig {
-    fn validate(&self, key: &str) -> Result<(), ConfigError> {
-        ConfigError::in_range(key, "pitch_up_deg", self.pitch_up_deg, -90.0, 90.0)?;
+    fn check(&self, key: &str, errors: &mut ConfigErrors) {
+        errors.check(ConfigError::in_range(key, "pitch_up_deg", self.pitch_up_deg, -90.0, 90.0));
         if !self.lever_b_m.iter().all(|v| v.is_finite() && v.abs() <= 10.0) {
-            return Err(ConfigError::new(ConfigError::key(key, "lever_b_m"), "must be 3 finite numbers within ±10 m"));
+            errors.push(ConfigError::new(ConfigError::key(key, "lever_b_m"), "must be 3 finite numbers within ±10 m"));
         }
-        Ok(())
     }
 }
 

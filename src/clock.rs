@@ -65,7 +65,7 @@ use std::collections::VecDeque;
 
 use serde::{Deserialize, Serialize};
 
-use crate::config::{ConfigError, Validate};
+use crate::config::{ConfigError, ConfigErrors, Validate};
 
 /// Settings of a `ClockMap`.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -89,16 +89,16 @@ impl Default for ClockMapConfig {
 }
 
 impl Validate for ClockMapConfig {
-    fn validate(&self, key: &str) -> Result<(), ConfigError> {
-        ConfigError::in_range(key, "step_threshold_s", self.step_threshold_s, 0.001, 4.0)?;
+    fn check(&self, key: &str, errors: &mut ConfigErrors) {
+        errors.check(ConfigError::in_range(key, "step_threshold_s", self.step_threshold_s, 0.001, 4.0));
         if !(1..=1000).contains(&self.step_confirm) {
-            return Err(ConfigError::new(
+            errors.push(ConfigError::new(
                 ConfigError::key(key, "step_confirm"),
                 format!("must be in [1, 1000], got {}", self.step_confirm),
             ));
         }
-        ConfigError::in_range(key, "max_drift_ppm", self.max_drift_ppm, 0.0, 10_000.0)?;
-        ConfigError::in_range(key, "window_s", self.window_s, 1.0, 3600.0)
+        errors.check(ConfigError::in_range(key, "max_drift_ppm", self.max_drift_ppm, 0.0, 10_000.0));
+        errors.check(ConfigError::in_range(key, "window_s", self.window_s, 1.0, 3600.0));
     }
 }
 

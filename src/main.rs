@@ -42,7 +42,11 @@ fn main() -> std::process::ExitCode {
         Command::Envelope(a) => commands::envelope::main(a),
         Command::Bench(a) => commands::bench::main(a),
         Command::Run(a) => commands::run::main(a),
-        Command::CheckConfig(a) => commands::check_config::main(a),
+        Command::CheckConfig(a) => match commands::check_config::main(a) {
+            Ok(true) => Ok(()),
+            Ok(false) => return std::process::ExitCode::from(2),
+            Err(e) => Err(e),
+        },
         Command::FakeDetector(a) => commands::fake_detector::main(a),
         Command::Replay(a) => commands::replay::main(a),
         Command::Report(a) => commands::report::main(a),

@@ -168,6 +168,38 @@ fn config_errors_are_named_as_the_user_wrote_them_and_check_config_gives_a_verdi
 }
 
 #[test]
+fn every_problem_of_a_file_is_listed_with_its_line_by_check_config_and_run() {
+    // GIVEN three different problems: a range error, a mistyped key, a wrong type.
+    let file = scratch().join("three.toml");
+    std::fs::write(&file, "[runtime]\ncontrol_rate_hz = 0\n\n[link]\nurll = \"udpin:0.0.0.0:14540\"\n[detection]\nmax_age_s = \"old\"\n").unwrap();
+    let f = file.to_str().unwrap();
+    let expected = [
+        format!("{f}: line 2, column 19: `runtime.control_rate_hz`: must be in [2, 200], got 0"),
+        format!("{f}: line 5, column 1: `link.urll`: unknown field `urll`"),
+        format!("{f}: line 7, column 13: `detection.max_age_s`: invalid type"),
+    ];
+    // WHEN check-config reads it THEN all three, in file order, then the verdict.
+    let out = check_config(&file);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(out.stdout.is_empty());
+    let err = String::from_utf8_lossy(&out.stderr);
+    let lines: Vec<&str> = err.lines().collect();
+    assert_eq!(lines.len(), 4, "{err}");
+    for (line, want) in lines.iter().zip(&expected) {
+        assert!(line.starts_with(want.as_str()), "{line:?} is not {want:?}");
+    }
+    assert_eq!(lines[3], format!("check-config: {f} is not valid: 3 problems"));
+    // AND run stops before opening anything, listing the same three.
+    let out = Command::new(BIN).args(["run", "--config", f]).output().unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains(&format!("3 problems in {f}")), "{err}");
+    for want in &expected {
+        assert!(err.contains(want.as_str()), "{want:?} not in {err}");
+    }
+}
+
+#[test]
 fn run_without_an_autopilot_says_it_waits_in_plain_text() {
     // Nobody listens on this port: boxtrack waits, and says so; stderr is a pipe, so no colour.
     let _ = std::fs::remove_file(scratch().join("waiting.tlog"));

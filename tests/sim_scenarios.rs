@@ -42,7 +42,7 @@ fn a_file_with_a_mistake_names_the_key() {
         assert!(paper_text().contains(from), "fixture `{from}`");
         let path = temp_file("bad.toml", &paper_text().replacen(from, to, 1));
         match Scenario::load(path.to_str().unwrap()) {
-            Err(ScenarioError::Config { source, .. }) => assert_eq!(source.key, key, "{source}"),
+            Err(ScenarioError::Config { source, .. }) => assert_eq!(source.keys(), [key], "{source}"),
             other => panic!("{key}: expected a config error, got {other:?}"),
         }
     }

@@ -1,6 +1,7 @@
 //! `boxtrack check-config FILE`: validates a `run` configuration and prints the effective
 //! configuration (defaults filled in) as TOML on stdout, then a verdict line on stderr. A bad
-//! file exits 2 with the key and the reason on stderr. Every key of the file that overrides a
+//! file exits 2 with every problem found on stderr, one a line (the file, the line and column,
+//! the key, the reason: `config::parse_toml`), then the verdict line. Every key of the file that overrides a
 //! tuning default (`crate::tuning::TUNING_KEYS`) gets a warning on stderr: the file is valid,
 //! but it flies a configuration that `boxtrack envelope` did not measure. Also reads the
 //! signing key file (if configured), since `run` would
@@ -10,7 +11,7 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 
-use crate::config::ConfigError;
+use crate::config::{ConfigError, ConfigErrors};
 use crate::runtime::config::{Overrides, RunConfig};
 
 /// Arguments of `boxtrack check-config`.
@@ -20,17 +21,22 @@ pub struct Args {
     pub file: PathBuf,
 }
 
-pub fn main(args: Args) -> anyhow::Result<()> {
-    let cfg = load(&args.file)?;
-    // `load` has read and parsed it; read again for the keys as written.
+/// Ok(true) for a valid file, Ok(false) when it is not (exit 2; every problem and the
+/// verdict are on stderr); Err when it cannot be read.
+pub fn main(args: Args) -> anyhow::Result<bool> {
     let text = std::fs::read_to_string(&args.file).with_context(|| format!("cannot read {}", args.file.display()))?;
+    let what = args.file.display().to_string();
+    let cfg = match RunConfig::from_toml(&text, &what) {
+        Ok(cfg) => cfg,
+        Err(errors) => return Ok(refuse(&what, &errors)),
+    };
     for key in crate::tuning::tuning_overrides(&text) {
-        eprintln!("{}", crate::tuning::warning(&args.file.display().to_string(), &key));
+        eprintln!("{}", crate::tuning::warning(&what, &key));
     }
-    cfg.security.load_key().map_err(|e| {
+    if let Err(e) = cfg.security.load_key() {
         let e = ConfigError::new("security.signing_key_file", e.to_string());
-        anyhow::anyhow!("bad configuration {}: {e}", args.file.display())
-    })?;
+        return Ok(refuse(&what, &e.into()));
+    }
     if let Some(p) = cfg.tlog.path.as_ref().filter(|p| p.exists()) {
         eprintln!("note: [tlog] path {} exists; `run` will refuse to overwrite it", p.display());
     }
@@ -45,14 +51,22 @@ pub fn main(args: Args) -> anyhow::Result<()> {
         cfg.runtime.engage,
         cfg.tlog.path.as_ref().map_or("none".to_owned(), |p| p.display().to_string())
     );
-    Ok(())
+    Ok(true)
 }
 
-/// Reads and validates a configuration file; the error names the file, the key and why.
+/// Prints every problem and the verdict; false, for `main`'s result.
+fn refuse(what: &str, errors: &ConfigErrors) -> bool {
+    eprintln!("{}", errors.listing(what));
+    eprintln!("check-config: {what} is not valid: {}", errors.count());
+    false
+}
+
+/// Reads and validates a configuration file; the error lists every problem, each with the
+/// file, line and column, key and why.
 pub fn load(path: &std::path::Path) -> anyhow::Result<RunConfig> {
     let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
     let what = path.display().to_string();
-    RunConfig::from_toml(&text, &what).map_err(|e| anyhow::anyhow!("bad configuration {what}: {e}"))
+    RunConfig::from_toml(&text, &what).map_err(|e| anyhow::anyhow!("bad configuration: {}", e.report(&what)))
 }
 
 /// The configuration file and the command-line values that override it, for the commands

@@ -18,7 +18,7 @@ use nalgebra::{Matrix3, Rotation3, UnitQuaternion, Vector3};
 use serde::{Deserialize, Serialize};
 
 use super::Setpoint;
-use crate::config::{ConfigError, Validate};
+use crate::config::{ConfigError, ConfigErrors, Validate};
 use crate::geometry::{wrap_pi, VehicleState};
 
 /// Standard gravity (m/s²).
@@ -89,20 +89,21 @@ impl Default for BodyRateConfig {
 }
 
 impl Validate for BodyRateConfig {
-    fn validate(&self, key: &str) -> Result<(), ConfigError> {
-        ConfigError::positive(key, "k_v_horizontal_per_s", self.k_v_horizontal_per_s)?;
-        ConfigError::positive(key, "k_v_vertical_per_s", self.k_v_vertical_per_s)?;
-        ConfigError::positive(key, "k_att_tilt_per_s", self.k_att_tilt_per_s)?;
-        ConfigError::positive(key, "k_att_yaw_per_s", self.k_att_yaw_per_s)?;
-        ConfigError::in_range(key, "max_tilt_deg", self.max_tilt_deg, 1.0, 60.0)?;
-        ConfigError::positive(key, "max_rate_dps", self.max_rate_dps)?;
-        ConfigError::positive(key, "max_vertical_accel_mps2", self.max_vertical_accel_mps2)?;
-        ConfigError::in_range(key, "max_yaw_lead_deg", self.max_yaw_lead_deg, 1.0, 90.0)?;
-        ConfigError::in_range(key, "hover_thrust", self.hover_thrust, 0.05, 0.95)?;
-        ConfigError::in_range(key, "min_thrust", self.min_thrust, 0.0, self.hover_thrust)?;
-        ConfigError::positive(key, "climb_rate_max_mps", self.climb_rate_max_mps)?;
-        ConfigError::positive(key, "descent_rate_max_mps", self.descent_rate_max_mps)?;
-        Ok(())
+    fn check(&self, key: &str, errors: &mut ConfigErrors) {
+        errors.check(ConfigError::positive(key, "k_v_horizontal_per_s", self.k_v_horizontal_per_s));
+        errors.check(ConfigError::positive(key, "k_v_vertical_per_s", self.k_v_vertical_per_s));
+        errors.check(ConfigError::positive(key, "k_att_tilt_per_s", self.k_att_tilt_per_s));
+        errors.check(ConfigError::positive(key, "k_att_yaw_per_s", self.k_att_yaw_per_s));
+        errors.check(ConfigError::in_range(key, "max_tilt_deg", self.max_tilt_deg, 1.0, 60.0));
+        errors.check(ConfigError::positive(key, "max_rate_dps", self.max_rate_dps));
+        errors.check(ConfigError::positive(key, "max_vertical_accel_mps2", self.max_vertical_accel_mps2));
+        errors.check(ConfigError::in_range(key, "max_yaw_lead_deg", self.max_yaw_lead_deg, 1.0, 90.0));
+        // The least thrust is judged against the hover thrust only when that one is sane.
+        let hover = ConfigError::in_range(key, "hover_thrust", self.hover_thrust, 0.05, 0.95);
+        let max_min_thrust = if errors.check(hover) { self.hover_thrust } else { 0.95 };
+        errors.check(ConfigError::in_range(key, "min_thrust", self.min_thrust, 0.0, max_min_thrust));
+        errors.check(ConfigError::positive(key, "climb_rate_max_mps", self.climb_rate_max_mps));
+        errors.check(ConfigError::positive(key, "descent_rate_max_mps", self.descent_rate_max_mps));
     }
 }
 

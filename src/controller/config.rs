@@ -6,7 +6,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::config::{ConfigError, Validate};
+use crate::config::{ConfigError, ConfigErrors, Validate};
 
 /// Which camera degrees of freedom the least-squares solve may command. The camera's `v_x`
 /// is never in the solve: the viewing-angle law sets it. A DOF outside the set is never
@@ -107,11 +107,10 @@ impl Default for AngleLawConfig {
 }
 
 impl Validate for AngleLawConfig {
-    fn validate(&self, key: &str) -> Result<(), ConfigError> {
-        ConfigError::positive(key, "gain_mps_per_rad", self.gain_mps_per_rad)?;
-        ConfigError::positive(key, "max_mps", self.max_mps)?;
-        ConfigError::positive(key, "min_target_speed_mps", self.min_target_speed_mps)?;
-        Ok(())
+    fn check(&self, key: &str, errors: &mut ConfigErrors) {
+        errors.check(ConfigError::positive(key, "gain_mps_per_rad", self.gain_mps_per_rad));
+        errors.check(ConfigError::positive(key, "max_mps", self.max_mps));
+        errors.check(ConfigError::positive(key, "min_target_speed_mps", self.min_target_speed_mps));
     }
 }
 
@@ -164,15 +163,15 @@ impl Default for ControllerConfig {
 }
 
 impl Validate for ControllerConfig {
-    fn validate(&self, key: &str) -> Result<(), ConfigError> {
-        ConfigError::positive(key, "gain_lambda_per_s", self.gain_lambda_per_s)?;
+    fn check(&self, key: &str, errors: &mut ConfigErrors) {
+        errors.check(ConfigError::positive(key, "gain_lambda_per_s", self.gain_lambda_per_s));
         // |x*| ≤ 2 is a 63° half-angle off the optical axis: beyond any sane camera.
-        ConfigError::in_range(key, "x1_star", self.x1_star, -2.0, 2.0)?;
-        ConfigError::in_range(key, "x2_star", self.x2_star, -2.0, 2.0)?;
-        ConfigError::positive(key, "d_exp_m", self.d_exp_m)?;
-        ConfigError::positive(key, "max_feedback_speed_mps", self.max_feedback_speed_mps)?;
-        ConfigError::in_range(key, "rank_tol_rel", self.rank_tol_rel, 1e-15, 0.1)?;
-        self.angle_law.validate(&ConfigError::key(key, "angle_law"))
+        errors.check(ConfigError::in_range(key, "x1_star", self.x1_star, -2.0, 2.0));
+        errors.check(ConfigError::in_range(key, "x2_star", self.x2_star, -2.0, 2.0));
+        errors.check(ConfigError::positive(key, "d_exp_m", self.d_exp_m));
+        errors.check(ConfigError::positive(key, "max_feedback_speed_mps", self.max_feedback_speed_mps));
+        errors.check(ConfigError::in_range(key, "rank_tol_rel", self.rank_tol_rel, 1e-15, 0.1));
+        self.angle_law.check(&ConfigError::key(key, "angle_law"), errors);
     }
 }
 
@@ -231,25 +230,24 @@ impl Default for EnvelopeConfig {
 }
 
 impl Validate for EnvelopeConfig {
-    fn validate(&self, key: &str) -> Result<(), ConfigError> {
-        ConfigError::positive(key, "max_horizontal_speed_mps", self.max_horizontal_speed_mps)?;
-        ConfigError::positive(key, "max_climb_speed_mps", self.max_climb_speed_mps)?;
-        ConfigError::positive(key, "max_descent_speed_mps", self.max_descent_speed_mps)?;
-        ConfigError::positive(key, "max_yaw_rate_radps", self.max_yaw_rate_radps)?;
-        ConfigError::positive(key, "max_accel_mps2", self.max_accel_mps2)?;
-        ConfigError::positive(key, "max_yaw_accel_radps2", self.max_yaw_accel_radps2)?;
-        ConfigError::finite(key, "min_altitude_m", self.min_altitude_m)?;
-        ConfigError::finite(key, "max_altitude_m", self.max_altitude_m)?;
+    fn check(&self, key: &str, errors: &mut ConfigErrors) {
+        errors.check(ConfigError::positive(key, "max_horizontal_speed_mps", self.max_horizontal_speed_mps));
+        errors.check(ConfigError::positive(key, "max_climb_speed_mps", self.max_climb_speed_mps));
+        errors.check(ConfigError::positive(key, "max_descent_speed_mps", self.max_descent_speed_mps));
+        errors.check(ConfigError::positive(key, "max_yaw_rate_radps", self.max_yaw_rate_radps));
+        errors.check(ConfigError::positive(key, "max_accel_mps2", self.max_accel_mps2));
+        errors.check(ConfigError::positive(key, "max_yaw_accel_radps2", self.max_yaw_accel_radps2));
+        errors.check(ConfigError::finite(key, "min_altitude_m", self.min_altitude_m));
+        errors.check(ConfigError::finite(key, "max_altitude_m", self.max_altitude_m));
         if self.max_altitude_m <= self.min_altitude_m {
-            return Err(ConfigError::new(
+            errors.push(ConfigError::new(
                 ConfigError::key(key, "max_altitude_m"),
                 format!("must be above min_altitude_m ({}), got {}", self.min_altitude_m, self.max_altitude_m),
             ));
         }
-        ConfigError::positive(key, "max_distance_from_home_m", self.max_distance_from_home_m)?;
-        ConfigError::positive(key, "boundary_gain_per_s", self.boundary_gain_per_s)?;
-        ConfigError::positive(key, "max_dt_s", self.max_dt_s)?;
-        Ok(())
+        errors.check(ConfigError::positive(key, "max_distance_from_home_m", self.max_distance_from_home_m));
+        errors.check(ConfigError::positive(key, "boundary_gain_per_s", self.boundary_gain_per_s));
+        errors.check(ConfigError::positive(key, "max_dt_s", self.max_dt_s));
     }
 }
 
@@ -265,9 +263,9 @@ mod tests {
         envelope: EnvelopeConfig,
     }
     impl Validate for Doc {
-        fn validate(&self, _key: &str) -> Result<(), ConfigError> {
-            self.controller.validate("controller")?;
-            self.envelope.validate("envelope")
+        fn check(&self, _key: &str, errors: &mut ConfigErrors) {
+            self.controller.check("controller", errors);
+            self.envelope.check("envelope", errors);
         }
     }
 
@@ -300,7 +298,7 @@ mod tests {
         ];
         for (text, key) in cases {
             let e = parse_toml::<Doc>(text, "test").unwrap_err();
-            assert_eq!(e.key, key, "{text}: {e}");
+            assert_eq!(e.keys(), [key], "{text}: {e}");
         }
     }
 }

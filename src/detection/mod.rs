@@ -45,7 +45,7 @@
 use serde::{Deserialize, Serialize};
 
 use crate::camera::BoxPx;
-use crate::config::{ConfigError, Validate};
+use crate::config::{ConfigError, ConfigErrors, Validate};
 
 pub mod camera;
 pub mod json;
@@ -278,28 +278,27 @@ impl DetectionConfig {
 }
 
 impl Validate for DetectionConfig {
-    fn validate(&self, key: &str) -> Result<(), ConfigError> {
+    fn check(&self, key: &str, errors: &mut ConfigErrors) {
         if let Err(e) = self.bind_addr() {
-            return Err(ConfigError::new(ConfigError::key(key, "bind"), e.reason));
+            errors.push(ConfigError::new(ConfigError::key(key, "bind"), e.reason));
         }
-        ConfigError::in_range(key, "max_age_s", self.max_age_s, 0.001, 10.0)?;
-        ConfigError::in_range(key, "max_future_s", self.max_future_s, 0.0, 10.0)?;
-        ConfigError::in_range(key, "warn_interval_s", self.warn_interval_s, 0.0, 3600.0)?;
+        errors.check(ConfigError::in_range(key, "max_age_s", self.max_age_s, 0.001, 10.0));
+        errors.check(ConfigError::in_range(key, "max_future_s", self.max_future_s, 0.0, 10.0));
+        errors.check(ConfigError::in_range(key, "warn_interval_s", self.warn_interval_s, 0.0, 3600.0));
         if self.channel_capacity == 0 {
-            return Err(ConfigError::new(ConfigError::key(key, "channel_capacity"), "must be at least 1"));
+            errors.push(ConfigError::new(ConfigError::key(key, "channel_capacity"), "must be at least 1"));
         }
         if let Some(a) = self.allow_from.iter().find(|a| a.parse::<std::net::SocketAddr>().is_err()) {
-            return Err(ConfigError::new(
+            errors.push(ConfigError::new(
                 ConfigError::key(key, "allow_from"),
                 format!("expected IP:PORT such as 127.0.0.1:5000, got {a:?}"),
             ));
         }
         if self.allow_from.len() > json::MAX_SENDERS {
-            return Err(ConfigError::new(ConfigError::key(key, "allow_from"), format!("at most {} senders", json::MAX_SENDERS)));
+            errors.push(ConfigError::new(ConfigError::key(key, "allow_from"), format!("at most {} senders", json::MAX_SENDERS)));
         }
         if let Some(c) = self.classes.iter().find(|c| c.trim().is_empty()) {
-            return Err(ConfigError::new(ConfigError::key(key, "classes"), format!("empty class name {c:?}")));
+            errors.push(ConfigError::new(ConfigError::key(key, "classes"), format!("empty class name {c:?}")));
         }
-        Ok(())
     }
 }

@@ -15,7 +15,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::config::{ConfigError, Validate};
+use crate::config::{ConfigError, ConfigErrors, Validate};
 use crate::geometry::Frame;
 
 /// Which area channel the filter measures.
@@ -143,15 +143,15 @@ impl TargetConfig {
 }
 
 impl Validate for TargetConfig {
-    fn validate(&self, key: &str) -> Result<(), ConfigError> {
-        ConfigError::positive(key, "length_m", self.length_m)?;
-        ConfigError::positive(key, "width_m", self.width_m)?;
-        ConfigError::positive(key, "height_m", self.height_m)?;
-        ConfigError::non_negative(key, "heading_min_speed_mps", self.heading_min_speed_mps)?;
-        ConfigError::positive(key, "heading_baseline_m", self.heading_baseline_m)?;
-        ConfigError::in_range(key, "heading_std_deg", self.heading_std_deg, 0.0, 90.0)?;
-        ConfigError::in_range(key, "heading_velocity_std_deg", self.heading_velocity_std_deg, 0.0, 90.0)?;
-        ConfigError::in_range(key, "heading_std_unknown_deg", self.heading_std_unknown_deg, 0.0, 90.0)
+    fn check(&self, key: &str, errors: &mut ConfigErrors) {
+        errors.check(ConfigError::positive(key, "length_m", self.length_m));
+        errors.check(ConfigError::positive(key, "width_m", self.width_m));
+        errors.check(ConfigError::positive(key, "height_m", self.height_m));
+        errors.check(ConfigError::non_negative(key, "heading_min_speed_mps", self.heading_min_speed_mps));
+        errors.check(ConfigError::positive(key, "heading_baseline_m", self.heading_baseline_m));
+        errors.check(ConfigError::in_range(key, "heading_std_deg", self.heading_std_deg, 0.0, 90.0));
+        errors.check(ConfigError::in_range(key, "heading_velocity_std_deg", self.heading_velocity_std_deg, 0.0, 90.0));
+        errors.check(ConfigError::in_range(key, "heading_std_unknown_deg", self.heading_std_unknown_deg, 0.0, 90.0));
     }
 }
 
@@ -178,19 +178,18 @@ impl Default for SigmaConfig {
 }
 
 impl Validate for SigmaConfig {
-    fn validate(&self, key: &str) -> Result<(), ConfigError> {
-        ConfigError::in_range(key, "alpha", self.alpha, 1e-4, 10.0)?;
-        ConfigError::finite(key, "beta", self.beta)?;
-        ConfigError::finite(key, "kappa", self.kappa)?;
+    fn check(&self, key: &str, errors: &mut ConfigErrors) {
+        let alpha_ok = errors.check(ConfigError::in_range(key, "alpha", self.alpha, 1e-4, 10.0));
+        errors.check(ConfigError::finite(key, "beta", self.beta));
+        let kappa_ok = errors.check(ConfigError::finite(key, "kappa", self.kappa));
         let n = crate::estimator::N_X as f64;
         let lambda = self.alpha * self.alpha * (n + self.kappa) - n;
-        if !(n + lambda > 0.0) {
-            return Err(ConfigError::new(
+        if alpha_ok && kappa_ok && !(n + lambda > 0.0) {
+            errors.push(ConfigError::new(
                 ConfigError::key(key, "kappa"),
                 format!("n + λ = α²(n + κ) must be > 0 (n = {n}), got {}", n + lambda),
             ));
         }
-        Ok(())
     }
 }
 
@@ -261,21 +260,20 @@ impl Default for AdaptiveQConfig {
 }
 
 impl Validate for AdaptiveQConfig {
-    fn validate(&self, key: &str) -> Result<(), ConfigError> {
+    fn check(&self, key: &str, errors: &mut ConfigErrors) {
         if self.window_n == 0 || self.window_n > 1_000_000 {
-            return Err(ConfigError::new(ConfigError::key(key, "window_n"), format!("must be in 1..=1000000, got {}", self.window_n)));
+            errors.push(ConfigError::new(ConfigError::key(key, "window_n"), format!("must be in 1..=1000000, got {}", self.window_n)));
         }
-        ConfigError::in_range(key, "fading_b", self.fading_b, 1e-6, 1.0 - 1e-9)?;
-        ConfigError::positive(key, "floor_rel", self.floor_rel)?;
-        ConfigError::positive(key, "ceil_rel", self.ceil_rel)?;
-        ConfigError::in_range(key, "nis_gain", self.nis_gain, 0.0, 1.0)?;
+        errors.check(ConfigError::in_range(key, "fading_b", self.fading_b, 1e-6, 1.0 - 1e-9));
+        errors.check(ConfigError::positive(key, "floor_rel", self.floor_rel));
+        errors.check(ConfigError::positive(key, "ceil_rel", self.ceil_rel));
+        errors.check(ConfigError::in_range(key, "nis_gain", self.nis_gain, 0.0, 1.0));
         if self.ceil_rel < self.floor_rel {
-            return Err(ConfigError::new(
+            errors.push(ConfigError::new(
                 ConfigError::key(key, "ceil_rel"),
                 format!("must be ≥ floor_rel ({}), got {}", self.floor_rel, self.ceil_rel),
             ));
         }
-        Ok(())
     }
 }
 
@@ -373,11 +371,11 @@ impl Default for GuardConfig {
 }
 
 impl Validate for GuardConfig {
-    fn validate(&self, key: &str) -> Result<(), ConfigError> {
-        ConfigError::in_range(key, "max_range_m", self.max_range_m, 1.0, 1e6)?;
-        ConfigError::in_range(key, "max_speed_mps", self.max_speed_mps, 0.1, 1e4)?;
-        ConfigError::in_range(key, "max_position_std_m", self.max_position_std_m, 0.01, 1e8)?;
-        ConfigError::in_range(key, "max_velocity_std_mps", self.max_velocity_std_mps, 0.01, 1e4)
+    fn check(&self, key: &str, errors: &mut ConfigErrors) {
+        errors.check(ConfigError::in_range(key, "max_range_m", self.max_range_m, 1.0, 1e6));
+        errors.check(ConfigError::in_range(key, "max_speed_mps", self.max_speed_mps, 0.1, 1e4));
+        errors.check(ConfigError::in_range(key, "max_position_std_m", self.max_position_std_m, 0.01, 1e8));
+        errors.check(ConfigError::in_range(key, "max_velocity_std_mps", self.max_velocity_std_mps, 0.01, 1e4));
     }
 }
 
@@ -433,35 +431,34 @@ impl EstimatorConfig {
 }
 
 impl Validate for EstimatorConfig {
-    fn validate(&self, key: &str) -> Result<(), ConfigError> {
-        ConfigError::positive(key, "edge_noise_px", self.edge_noise_px)?;
+    fn check(&self, key: &str, errors: &mut ConfigErrors) {
+        errors.check(ConfigError::positive(key, "edge_noise_px", self.edge_noise_px));
         for (i, r) in self.r_diag.iter().enumerate() {
-            ConfigError::positive(key, &format!("r_diag[{i}]"), *r)?;
+            errors.check(ConfigError::positive(key, &format!("r_diag[{i}]"), *r));
         }
         for (i, q) in self.q0_diag.iter().enumerate() {
-            ConfigError::positive(key, &format!("q0_diag[{i}]"), *q)?;
+            errors.check(ConfigError::positive(key, &format!("q0_diag[{i}]"), *q));
         }
-        ConfigError::positive(key, "q_reference_dt_s", self.q_reference_dt_s)?;
-        ConfigError::non_negative(key, "feature_noise_rel", self.feature_noise_rel)?;
-        ConfigError::non_negative(key, "vertical_accel_rel", self.vertical_accel_rel)?;
-        self.sigma.validate(&ConfigError::key(key, "sigma"))?;
-        self.adaptive_q.validate(&ConfigError::key(key, "adaptive_q"))?;
-        self.target.validate(&ConfigError::key(key, "target"))?;
-        ConfigError::positive(key, "nis_gate_box", self.nis_gate_box)?;
-        ConfigError::positive(key, "max_dt_s", self.max_dt_s)?;
-        ConfigError::positive(key, "max_coast_s", self.max_coast_s)?;
-        ConfigError::positive(key, "velocity_confident_std_mps", self.velocity_confident_std_mps)?;
-        ConfigError::in_range(key, "x3_min_per_m", self.x3_min_per_m, 1e-9, 1.0)?;
-        ConfigError::in_range(key, "init_x3_rel_std", self.init_x3_rel_std, 1e-6, 10.0)?;
-        ConfigError::positive(key, "init_velocity_std_mps", self.init_velocity_std_mps)?;
-        self.guard.validate(&ConfigError::key(key, "guard"))?;
+        errors.check(ConfigError::positive(key, "q_reference_dt_s", self.q_reference_dt_s));
+        errors.check(ConfigError::non_negative(key, "feature_noise_rel", self.feature_noise_rel));
+        errors.check(ConfigError::non_negative(key, "vertical_accel_rel", self.vertical_accel_rel));
+        self.sigma.check(&ConfigError::key(key, "sigma"), errors);
+        self.adaptive_q.check(&ConfigError::key(key, "adaptive_q"), errors);
+        self.target.check(&ConfigError::key(key, "target"), errors);
+        errors.check(ConfigError::positive(key, "nis_gate_box", self.nis_gate_box));
+        errors.check(ConfigError::positive(key, "max_dt_s", self.max_dt_s));
+        errors.check(ConfigError::positive(key, "max_coast_s", self.max_coast_s));
+        errors.check(ConfigError::positive(key, "velocity_confident_std_mps", self.velocity_confident_std_mps));
+        errors.check(ConfigError::in_range(key, "x3_min_per_m", self.x3_min_per_m, 1e-9, 1.0));
+        errors.check(ConfigError::in_range(key, "init_x3_rel_std", self.init_x3_rel_std, 1e-6, 10.0));
+        errors.check(ConfigError::positive(key, "init_velocity_std_mps", self.init_velocity_std_mps));
+        self.guard.check(&ConfigError::key(key, "guard"), errors);
         if self.init_velocity_std_mps >= self.guard.max_velocity_std_mps {
-            return Err(ConfigError::new(
+            errors.push(ConfigError::new(
                 ConfigError::key(key, "guard.max_velocity_std_mps"),
                 format!("must be above init_velocity_std_mps ({}), got {}", self.init_velocity_std_mps, self.guard.max_velocity_std_mps),
             ));
         }
-        Ok(())
     }
 }
 
@@ -476,8 +473,8 @@ mod tests {
         estimator: EstimatorConfig,
     }
     impl Validate for File {
-        fn validate(&self, _key: &str) -> Result<(), ConfigError> {
-            self.estimator.validate("estimator")
+        fn check(&self, _key: &str, errors: &mut ConfigErrors) {
+            self.estimator.check("estimator", errors);
         }
     }
 
@@ -499,14 +496,14 @@ mod tests {
     #[test]
     fn bad_values_name_their_key() {
         let e = parse_toml::<File>("[estimator.adaptive_q]\nwindow_n = 0\n", "test").unwrap_err();
-        assert_eq!(e.key, "estimator.adaptive_q.window_n", "{e}");
+        assert_eq!(e.keys(), ["estimator.adaptive_q.window_n"], "{e}");
         let e = parse_toml::<File>("[estimator]\nr_diag = [20, 20, -1, 1e-4, 1e-4, 1e-4]\n", "test").unwrap_err();
-        assert_eq!(e.key, "estimator.r_diag[2]", "{e}");
+        assert_eq!(e.keys(), ["estimator.r_diag[2]"], "{e}");
         let e = parse_toml::<File>("[estimator.sigma]\nalpha = 0.1\nkappa = -9.5\n", "test").unwrap_err();
-        assert_eq!(e.key, "estimator.sigma.kappa", "{e}");
+        assert_eq!(e.keys(), ["estimator.sigma.kappa"], "{e}");
         let e = parse_toml::<File>("[estimator]\nnis_gait_box = 3.0\n", "test").unwrap_err();
-        assert_eq!(e.key, "estimator.nis_gait_box", "{e}");
+        assert_eq!(e.keys(), ["estimator.nis_gait_box"], "{e}");
         let e = parse_toml::<File>("[estimator.target]\nwidth_m = 0\n", "test").unwrap_err();
-        assert_eq!(e.key, "estimator.target.width_m", "{e}");
+        assert_eq!(e.keys(), ["estimator.target.width_m"], "{e}");
     }
 }

@@ -93,7 +93,7 @@ use super::inbound::{Accepted, InboundCounters, InboundFilter, InboundPolicy, Re
 use super::messages::{Target, OUR_COMPONENT_ID};
 use super::flavour::AutopilotConfig;
 use super::signing::{SecurityConfig, SigningKeyError};
-use crate::config::{ConfigError, Validate};
+use crate::config::{ConfigError, ConfigErrors, Validate};
 
 /// Companion wall clock: microseconds since the UNIX epoch (0 if the clock is before 1970).
 pub fn unix_now_us() -> u64 {
@@ -147,12 +147,14 @@ impl Default for LinkConfig {
 }
 
 impl Validate for LinkConfig {
-    fn validate(&self, key: &str) -> Result<(), ConfigError> {
-        LinkAddress::parse(&self.url).map_err(|reason| ConfigError::new(ConfigError::key(key, "url"), reason))?;
-        ConfigError::in_range(key, "telemetry_rate_hz", self.telemetry_rate_hz, 0.0, 1000.0)?;
-        ConfigError::in_range(key, "write_timeout_s", self.write_timeout_s, 0.001, 10.0)?;
-        ConfigError::in_range(key, "reconnect_min_s", self.reconnect_min_s, 0.01, 10.0)?;
-        ConfigError::in_range(key, "reconnect_max_s", self.reconnect_max_s, self.reconnect_min_s, 60.0)
+    fn check(&self, key: &str, errors: &mut ConfigErrors) {
+        errors.check(LinkAddress::parse(&self.url).map(|_| ()).map_err(|reason| ConfigError::new(ConfigError::key(key, "url"), reason)));
+        errors.check(ConfigError::in_range(key, "telemetry_rate_hz", self.telemetry_rate_hz, 0.0, 1000.0));
+        errors.check(ConfigError::in_range(key, "write_timeout_s", self.write_timeout_s, 0.001, 10.0));
+        // The longest wait is judged against the shortest only when that one is sane.
+        if errors.check(ConfigError::in_range(key, "reconnect_min_s", self.reconnect_min_s, 0.01, 10.0)) {
+            errors.check(ConfigError::in_range(key, "reconnect_max_s", self.reconnect_max_s, self.reconnect_min_s, 60.0));
+        }
     }
 }
 

@@ -46,7 +46,7 @@ use mavlink::dialects::ardupilotmega::{MavAutopilot, MavType};
 use serde::{Deserialize, Serialize};
 
 use super::messages::AUTOPILOT_COMPONENT_ID;
-use crate::config::{ConfigError, Validate};
+use crate::config::{ConfigError, ConfigErrors, Validate};
 
 /// PX4 main modes.
 pub mod px4 {
@@ -173,14 +173,13 @@ impl Default for AutopilotConfig {
 }
 
 impl Validate for AutopilotConfig {
-    fn validate(&self, key: &str) -> Result<(), ConfigError> {
+    fn check(&self, key: &str, errors: &mut ConfigErrors) {
         if self.component_id == 0 {
-            return Err(ConfigError::new(
+            errors.push(ConfigError::new(
                 ConfigError::key(key, "component_id"),
                 "0 is the broadcast id, not a component (the autopilot is normally 1)",
             ));
         }
-        Ok(())
     }
 }
 

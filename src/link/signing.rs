@@ -18,7 +18,7 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
-use crate::config::{ConfigError, Validate};
+use crate::config::{ConfigError, ConfigErrors, Validate};
 
 /// The `[security]` section.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize, Default)]
@@ -35,17 +35,16 @@ pub struct SecurityConfig {
 }
 
 impl Validate for SecurityConfig {
-    fn validate(&self, key: &str) -> Result<(), ConfigError> {
+    fn check(&self, key: &str, errors: &mut ConfigErrors) {
         if self.require_signed && self.signing_key_file.is_none() {
-            return Err(ConfigError::new(
+            errors.push(ConfigError::new(
                 ConfigError::key(key, "require_signed"),
                 "needs `signing_key_file`: without a key no frame can be verified",
             ));
         }
         if self.signing_key_file.as_ref().is_some_and(|p| p.as_os_str().is_empty()) {
-            return Err(ConfigError::new(ConfigError::key(key, "signing_key_file"), "must not be empty"));
+            errors.push(ConfigError::new(ConfigError::key(key, "signing_key_file"), "must not be empty"));
         }
-        Ok(())
     }
 }
 

@@ -47,7 +47,7 @@ use serde::{Deserialize, Serialize};
 use super::flavour::{Autopilot, Mode, Unsupported, Vehicle};
 use super::messages::{set_message_interval, Target};
 use crate::clock::{ClockMap, MapQuality};
-use crate::config::{ConfigError, Validate};
+use crate::config::{ConfigError, ConfigErrors, Validate};
 use crate::geometry::VehicleState;
 
 /// Pose history settings.
@@ -67,9 +67,9 @@ impl Default for VehicleConfig {
 }
 
 impl Validate for VehicleConfig {
-    fn validate(&self, key: &str) -> Result<(), ConfigError> {
-        ConfigError::in_range(key, "history_s", self.history_s, 0.1, 60.0)?;
-        ConfigError::in_range(key, "max_extrapolation_s", self.max_extrapolation_s, 0.0, 1.0)
+    fn check(&self, key: &str, errors: &mut ConfigErrors) {
+        errors.check(ConfigError::in_range(key, "history_s", self.history_s, 0.1, 60.0));
+        errors.check(ConfigError::in_range(key, "max_extrapolation_s", self.max_extrapolation_s, 0.0, 1.0));
     }
 }
 
@@ -447,9 +447,9 @@ impl Default for StreamRates {
 }
 
 impl Validate for StreamRates {
-    fn validate(&self, key: &str) -> Result<(), ConfigError> {
-        ConfigError::in_range(key, "attitude_hz", self.attitude_hz, 1.0, 400.0)?;
-        ConfigError::in_range(key, "position_hz", self.position_hz, 1.0, 400.0)
+    fn check(&self, key: &str, errors: &mut ConfigErrors) {
+        errors.check(ConfigError::in_range(key, "attitude_hz", self.attitude_hz, 1.0, 400.0));
+        errors.check(ConfigError::in_range(key, "position_hz", self.position_hz, 1.0, 400.0));
     }
 }
 

@@ -14,7 +14,7 @@ use std::path::PathBuf;
 use serde::{Deserialize, Serialize};
 
 use crate::camera::Intrinsics;
-use crate::config::{parse_toml, ConfigError, Validate};
+use crate::config::{parse_toml, ConfigError, ConfigErrors, Validate};
 use crate::controller::body_rate::BodyRateConfig;
 use crate::controller::{ControllerConfig, EnvelopeConfig};
 use crate::detection::{DetectionConfig, DetectionSource};
@@ -43,25 +43,25 @@ pub struct RunConfig {
 }
 
 impl Validate for RunConfig {
-    fn validate(&self, _key: &str) -> Result<(), ConfigError> {
-        self.link.validate("link")?;
-        self.autopilot.validate("autopilot")?;
-        self.camera.validate("camera")?;
-        self.estimator.validate("estimator")?;
-        self.controller.validate("controller")?;
-        self.envelope.validate("envelope")?;
-        self.body_rate.validate("body_rate")?;
-        self.runtime.validate("runtime")?;
-        self.detection.validate("detection")?;
-        self.tlog.validate("tlog")?;
-        self.security.validate("security")?;
-        Ok(())
+    fn check(&self, _key: &str, errors: &mut ConfigErrors) {
+        self.link.check("link", errors);
+        self.autopilot.check("autopilot", errors);
+        self.camera.check("camera", errors);
+        self.estimator.check("estimator", errors);
+        self.controller.check("controller", errors);
+        self.envelope.check("envelope", errors);
+        self.body_rate.check("body_rate", errors);
+        self.runtime.check("runtime", errors);
+        self.detection.check("detection", errors);
+        self.tlog.check("tlog", errors);
+        self.security.check("security", errors);
     }
 }
 
 impl RunConfig {
-    /// Parses and validates a configuration file's text (`what` names it in errors).
-    pub fn from_toml(text: &str, what: &str) -> Result<Self, ConfigError> {
+    /// Parses and validates a configuration file's text (`what` names it in errors); every
+    /// problem found, each with its key, line and column.
+    pub fn from_toml(text: &str, what: &str) -> Result<Self, ConfigErrors> {
         parse_toml(text, what)
     }
 
@@ -70,20 +70,22 @@ impl RunConfig {
         toml::to_string(self).unwrap_or_else(|e| format!("# cannot print the configuration: {e}\n"))
     }
 
-    /// Applies command-line values over the file's, then validates the result again.
-    pub fn apply(&mut self, o: &Overrides) -> Result<(), ConfigError> {
+    /// Applies command-line values over the file's, then validates the result again. A
+    /// problem with a value from the command line is named by its flag (`--link`), as the
+    /// user typed it, not by the file's key (`link.url`).
+    pub fn apply(&mut self, o: &Overrides) -> Result<(), ConfigErrors> {
+        let mut errors = ConfigErrors::default();
         if let Some(url) = &o.link {
             self.link.url = url.clone();
-            // Named as the user typed it, not as the file's `link.url`.
-            self.link.validate("link").map_err(|e| ConfigError::new("--link", e.reason))?;
         }
         if let Some(det) = &o.detections {
-            let bind = det.strip_prefix("udp:").ok_or_else(|| {
-                ConfigError::new("--detections", format!("expected udp:HOST:PORT, got {det:?}"))
-            })?;
-            self.detection.source = DetectionSource::Udp;
-            self.detection.bind = bind.to_owned();
-            self.detection.bind_addr().map_err(|e| ConfigError::new("--detections", e.reason))?;
+            match det.strip_prefix("udp:") {
+                Some(bind) => {
+                    self.detection.source = DetectionSource::Udp;
+                    self.detection.bind = bind.to_owned();
+                }
+                None => errors.push(ConfigError::new("--detections", format!("expected udp:HOST:PORT, got {det:?}"))),
+            }
         }
         if let Some(p) = &o.tlog {
             self.tlog.path = Some(p.clone());
@@ -91,7 +93,15 @@ impl RunConfig {
         if o.dry_run {
             self.runtime.dry_run = true;
         }
-        self.validate("")
+        let mut checks = ConfigErrors::default();
+        self.check("", &mut checks);
+        for mut e in checks.iter().cloned() {
+            if let Some(flag) = o.flag_for(&e.key) {
+                e.key = flag.to_owned();
+            }
+            errors.push(e);
+        }
+        errors.into_result()
     }
 }
 
@@ -102,6 +112,18 @@ pub struct Overrides {
     pub detections: Option<String>,
     pub tlog: Option<PathBuf>,
     pub dry_run: bool,
+}
+
+impl Overrides {
+    /// The flag that set the file's `key`, when one did.
+    fn flag_for(&self, key: &str) -> Option<&'static str> {
+        match key {
+            "link.url" if self.link.is_some() => Some("--link"),
+            "detection.bind" if self.detections.is_some() => Some("--detections"),
+            "tlog.path" if self.tlog.is_some() => Some("--tlog"),
+            _ => None,
+        }
+    }
 }
 
 pub use crate::camera::MountConfig;
@@ -115,9 +137,9 @@ pub struct CameraConfig {
 }
 
 impl Validate for CameraConfig {
-    fn validate(&self, key: &str) -> Result<(), ConfigError> {
-        self.intrinsics.validate(&ConfigError::key(key, "intrinsics"))?;
-        self.mount.validate(&ConfigError::key(key, "mount"))
+    fn check(&self, key: &str, errors: &mut ConfigErrors) {
+        self.intrinsics.check(&ConfigError::key(key, "intrinsics"), errors);
+        self.mount.check(&ConfigError::key(key, "mount"), errors);
     }
 }
 
@@ -207,43 +229,43 @@ impl Default for RuntimeConfig {
 }
 
 impl Validate for RuntimeConfig {
-    fn validate(&self, key: &str) -> Result<(), ConfigError> {
+    fn check(&self, key: &str, errors: &mut ConfigErrors) {
         // PX4 needs ≥ 2 Hz to keep offboard; beyond 200 Hz nothing gains.
-        ConfigError::in_range(key, "control_rate_hz", self.control_rate_hz, 2.0, 200.0)?;
-        let period = 1.0 / self.control_rate_hz;
-        ConfigError::in_range(key, "track_timeout_s", self.track_timeout_s, period, 5.0)?;
-        if !(self.coast_s.is_finite() && self.coast_s >= self.track_timeout_s) {
-            return Err(ConfigError::new(
+        // The ages below are judged against the control period only when the rate is sane.
+        let rate_ok = errors.check(ConfigError::in_range(key, "control_rate_hz", self.control_rate_hz, 2.0, 200.0));
+        let period = if rate_ok { 1.0 / self.control_rate_hz } else { 0.0 };
+        let timeout_ok = errors.check(ConfigError::in_range(key, "track_timeout_s", self.track_timeout_s, period, 5.0));
+        if timeout_ok && !(self.coast_s.is_finite() && self.coast_s >= self.track_timeout_s) {
+            errors.push(ConfigError::new(
                 ConfigError::key(key, "coast_s"),
                 format!("must be ≥ track_timeout_s ({}), got {}", self.track_timeout_s, self.coast_s),
             ));
         }
-        ConfigError::non_negative(key, "lost_s", self.lost_s)?;
-        ConfigError::in_range(key, "link_timeout_s", self.link_timeout_s, 1.5, 60.0)?;
-        ConfigError::in_range(key, "engage_stream_s", self.engage_stream_s, 1.0, 30.0)?;
-        ConfigError::in_range(key, "mode_confirm_s", self.mode_confirm_s, 1.1, 30.0)?;
+        errors.check(ConfigError::non_negative(key, "lost_s", self.lost_s));
+        errors.check(ConfigError::in_range(key, "link_timeout_s", self.link_timeout_s, 1.5, 60.0));
+        errors.check(ConfigError::in_range(key, "engage_stream_s", self.engage_stream_s, 1.0, 30.0));
+        errors.check(ConfigError::in_range(key, "mode_confirm_s", self.mode_confirm_s, 1.1, 30.0));
         if !(1..=10).contains(&self.mode_attempts) {
-            return Err(ConfigError::new(
+            errors.push(ConfigError::new(
                 ConfigError::key(key, "mode_attempts"),
                 format!("must be in [1, 10], got {}", self.mode_attempts),
             ));
         }
-        ConfigError::in_range(key, "pose_max_age_s", self.pose_max_age_s, period, 5.0)?;
+        errors.check(ConfigError::in_range(key, "pose_max_age_s", self.pose_max_age_s, period, 5.0));
         if !(1..=1000).contains(&self.max_boxes_per_frame) {
-            return Err(ConfigError::new(
+            errors.push(ConfigError::new(
                 ConfigError::key(key, "max_boxes_per_frame"),
                 format!("must be in [1, 1000], got {}", self.max_boxes_per_frame),
             ));
         }
-        ConfigError::in_range(key, "telemetry_check_s", self.telemetry_check_s, 0.5, 60.0)?;
-        ConfigError::in_range(key, "telemetry_min_fraction", self.telemetry_min_fraction, 0.0, 1.0)?;
+        errors.check(ConfigError::in_range(key, "telemetry_check_s", self.telemetry_check_s, 0.5, 60.0));
+        errors.check(ConfigError::in_range(key, "telemetry_min_fraction", self.telemetry_min_fraction, 0.0, 1.0));
         if self.realtime_priority > 99 {
-            return Err(ConfigError::new(
+            errors.push(ConfigError::new(
                 ConfigError::key(key, "realtime_priority"),
                 format!("must be 0 (off) or a SCHED_FIFO priority in [1, 99], got {}", self.realtime_priority),
             ));
         }
-        Ok(())
     }
 }
 
@@ -278,18 +300,17 @@ impl Default for TlogConfig {
 pub const TLOG_TIME_PLACEHOLDER: &str = "{utc}";
 
 impl Validate for TlogConfig {
-    fn validate(&self, key: &str) -> Result<(), ConfigError> {
+    fn check(&self, key: &str, errors: &mut ConfigErrors) {
         if self.path.as_ref().is_some_and(|p| p.as_os_str().is_empty()) {
-            return Err(ConfigError::new(ConfigError::key(key, "path"), "must not be empty"));
+            errors.push(ConfigError::new(ConfigError::key(key, "path"), "must not be empty"));
         }
         if let Some(mb) = self.rotate_mb {
-            ConfigError::in_range(key, "rotate_mb", mb, 0.1, 100_000.0)?;
+            errors.check(ConfigError::in_range(key, "rotate_mb", mb, 0.1, 100_000.0));
         }
         if let Some(s) = self.rotate_s {
-            ConfigError::in_range(key, "rotate_s", s, 60.0, 604_800.0)?;
+            errors.check(ConfigError::in_range(key, "rotate_s", s, 60.0, 604_800.0));
         }
-        ConfigError::in_range(key, "foreign_per_s", self.foreign_per_s, 0.0, 1000.0)?;
-        Ok(())
+        errors.check(ConfigError::in_range(key, "foreign_per_s", self.foreign_per_s, 0.0, 1000.0));
     }
 }
 
@@ -358,8 +379,11 @@ mod tests {
         assert_eq!(again, c);
     }
 
+    /// The key of the one problem of `text`.
     fn key_of(text: &str) -> String {
-        RunConfig::from_toml(text, "t").unwrap_err().key
+        let e = RunConfig::from_toml(text, "t").unwrap_err();
+        assert_eq!(e.len(), 1, "{text:?}: {e}");
+        e.keys()[0].to_owned()
     }
 
     #[test]
@@ -390,6 +414,35 @@ mod tests {
         assert_eq!(key_of("[runtme]\n"), "runtme");
     }
 
+    /// WHY: a user fixing a file should see every problem at once, each where it is.
+    #[test]
+    fn a_file_with_several_problems_reports_every_one_at_its_line() {
+        // GIVEN a range error, an unknown variant, a cross-field error, a mistyped table and
+        // a bad array element.
+        let text = "[runtime]\n\
+                    control_rate_hz = 500\n\
+                    lost_action = \"explode\"\n\
+                    coast_s = 0.1\n\
+                    [envelop]   # the safety envelope\n\
+                    max_speed_mps = 3.0\n\
+                    [estimator]\n\
+                    r_diag = [20, 20, -1, 1e-4, 1e-4, 1e-4]\n";
+        let e = RunConfig::from_toml(text, "t").unwrap_err();
+        let places: Vec<_> = e.iter().map(|e| (e.key.as_str(), e.at.map(|p| (p.line, p.column)))).collect();
+        // THEN each one, in file order, at its value (the table at its name).
+        assert_eq!(
+            places,
+            [
+                ("runtime.control_rate_hz", Some((2, 19))),
+                ("runtime.lost_action", Some((3, 15))),
+                ("runtime.coast_s", Some((4, 11))),
+                ("envelop", Some((5, 2))),
+                ("estimator.r_diag[2]", Some((8, 19))),
+            ],
+            "{e}"
+        );
+    }
+
     #[test]
     fn command_line_values_override_the_file() {
         let mut c = RunConfig::from_toml("[link]\nurl = \"udpin:0.0.0.0:14540\"\n[tlog]\npath = \"a.tlog\"\n", "t").unwrap();
@@ -405,10 +458,10 @@ mod tests {
         assert_eq!(c.tlog.path, Some("b.tlog".into()));
         assert!(c.runtime.dry_run);
         let e = c.apply(&Overrides { detections: Some("tcp:1.2.3.4:5".into()), ..Default::default() }).unwrap_err();
-        assert_eq!(e.key, "--detections");
+        assert_eq!(e.keys(), ["--detections"]);
         // Named as typed on the command line, not as the file's key.
         let e = c.apply(&Overrides { link: Some("udp:1".into()), ..Default::default() }).unwrap_err();
-        assert_eq!(e.key, "--link");
+        assert_eq!(e.keys(), ["--link"]);
     }
 
     #[test]
@@ -433,7 +486,7 @@ mod tests {
         assert_eq!(RunConfig::default().tlog.foreign_per_s, 10.0);
         for (bad, key) in [("rotate_mb = 0", "tlog.rotate_mb"), ("rotate_s = 5", "tlog.rotate_s"), ("foreign_per_s = -1", "tlog.foreign_per_s")] {
             let e = RunConfig::from_toml(&format!("[tlog]\n{bad}\n"), "t").unwrap_err();
-            assert_eq!(e.key, key, "{bad}");
+            assert_eq!(e.keys(), [key], "{bad}");
         }
     }
 }

@@ -11,7 +11,7 @@
 use serde::{Deserialize, Serialize};
 
 use crate::camera::Intrinsics;
-use crate::config::{parse_toml, ConfigError, Validate};
+use crate::config::{parse_toml, ConfigError, ConfigErrors, Validate};
 use crate::controller::{ControllerConfig, EnvelopeConfig};
 use crate::estimator::EstimatorConfig;
 use crate::sim::trajectory::{Segment, TargetState, Trajectory};
@@ -59,20 +59,19 @@ impl Rates {
 }
 
 impl Validate for Rates {
-    fn validate(&self, key: &str) -> Result<(), ConfigError> {
-        ConfigError::in_range(key, "camera_hz", self.camera_hz, 1.0, 1000.0)?;
-        ConfigError::in_range(key, "control_hz", self.control_hz, 1.0, 1000.0)?;
+    fn check(&self, key: &str, errors: &mut ConfigErrors) {
+        let camera_ok = errors.check(ConfigError::in_range(key, "camera_hz", self.camera_hz, 1.0, 1000.0));
+        let control_ok = errors.check(ConfigError::in_range(key, "control_hz", self.control_hz, 1.0, 1000.0));
         let ratio = self.control_hz / self.camera_hz;
-        if ratio < 1.0 || (ratio - ratio.round()).abs() > 1e-9 {
-            return Err(ConfigError::new(
+        if camera_ok && control_ok && (ratio < 1.0 || (ratio - ratio.round()).abs() > 1e-9) {
+            errors.push(ConfigError::new(
                 ConfigError::key(key, "control_hz"),
                 format!("must be an integer multiple of camera_hz ({}), got {}", self.camera_hz, self.control_hz),
             ));
         }
         if self.physics_substeps == 0 || self.physics_substeps > 1000 {
-            return Err(ConfigError::new(ConfigError::key(key, "physics_substeps"), "must be in 1..=1000"));
+            errors.push(ConfigError::new(ConfigError::key(key, "physics_substeps"), "must be in 1..=1000"));
         }
-        Ok(())
     }
 }
 
@@ -124,14 +123,14 @@ impl TargetConfig {
 }
 
 impl Validate for TargetConfig {
-    fn validate(&self, key: &str) -> Result<(), ConfigError> {
-        self.size().validate(key)?;
-        ConfigError::finite(key, "position_ne_m[0]", self.position_ne_m[0])?;
-        ConfigError::finite(key, "position_ne_m[1]", self.position_ne_m[1])?;
-        ConfigError::finite(key, "ground_d_m", self.ground_d_m)?;
-        ConfigError::finite(key, "heading_deg", self.heading_deg)?;
-        ConfigError::non_negative(key, "speed_mps", self.speed_mps)?;
-        self.trajectory(key).map(|_| ())
+    fn check(&self, key: &str, errors: &mut ConfigErrors) {
+        self.size().check(key, errors);
+        errors.check(ConfigError::finite(key, "position_ne_m[0]", self.position_ne_m[0]));
+        errors.check(ConfigError::finite(key, "position_ne_m[1]", self.position_ne_m[1]));
+        errors.check(ConfigError::finite(key, "ground_d_m", self.ground_d_m));
+        errors.check(ConfigError::finite(key, "heading_deg", self.heading_deg));
+        errors.check(ConfigError::non_negative(key, "speed_mps", self.speed_mps));
+        errors.check(self.trajectory(key).map(|_| ()));
     }
 }
 
@@ -151,8 +150,8 @@ impl Default for MetricsConfig {
 }
 
 impl Validate for MetricsConfig {
-    fn validate(&self, key: &str) -> Result<(), ConfigError> {
-        ConfigError::non_negative(key, "settle_s", self.settle_s)
+    fn check(&self, key: &str, errors: &mut ConfigErrors) {
+        errors.check(ConfigError::non_negative(key, "settle_s", self.settle_s));
     }
 }
 
@@ -195,21 +194,21 @@ pub struct Scenario {
 }
 
 impl Validate for Scenario {
-    fn validate(&self, _key: &str) -> Result<(), ConfigError> {
+    fn check(&self, _key: &str, errors: &mut ConfigErrors) {
         if self.name.trim().is_empty() {
-            return Err(ConfigError::new("name", "must not be empty"));
+            errors.push(ConfigError::new("name", "must not be empty"));
         }
-        ConfigError::in_range("", "duration_s", self.duration_s, 0.1, 1e5)?;
-        self.rates.validate("rates")?;
-        self.camera.validate("camera")?;
-        self.mount.validate("mount")?;
-        self.target.validate("target")?;
-        self.detector.validate("detector")?;
-        self.vehicle.validate("vehicle")?;
-        self.metrics.validate("metrics")?;
-        self.estimator.validate("estimator")?;
-        self.controller.validate("controller")?;
-        self.envelope.validate("envelope")
+        errors.check(ConfigError::in_range("", "duration_s", self.duration_s, 0.1, 1e5));
+        self.rates.check("rates", errors);
+        self.camera.check("camera", errors);
+        self.mount.check("mount", errors);
+        self.target.check("target", errors);
+        self.detector.check("detector", errors);
+        self.vehicle.check("vehicle", errors);
+        self.metrics.check("metrics", errors);
+        self.estimator.check("estimator", errors);
+        self.controller.check("controller", errors);
+        self.envelope.check("envelope", errors);
     }
 }
 
@@ -227,13 +226,13 @@ pub enum ScenarioError {
     NotFound { name: String, builtins: String },
     #[error("reading scenario {path}: {source}")]
     Io { path: String, source: std::io::Error },
-    #[error("scenario {what}: {source}")]
-    Config { what: String, source: ConfigError },
+    #[error("scenario {}", .source.report(.what))]
+    Config { what: String, source: ConfigErrors },
 }
 
 impl Scenario {
     /// Parses and validates a scenario document; `what` names it in errors.
-    pub fn parse(text: &str, what: &str) -> Result<Self, ConfigError> {
+    pub fn parse(text: &str, what: &str) -> Result<Self, ConfigErrors> {
         parse_toml(text, what)
     }
 
@@ -314,7 +313,7 @@ mod tests {
         ];
         for (text, key) in cases {
             let e = Scenario::parse(&text, "paper.toml").unwrap_err();
-            assert_eq!(e.key, key, "{e}");
+            assert_eq!(e.keys(), [key], "{e}");
         }
     }
 
@@ -322,10 +321,12 @@ mod tests {
     fn segment_errors_name_the_segment() {
         let text = with("type = \"constant_velocity\"", "type = \"constant_velocity\"\nspeed = 3");
         let e = Scenario::parse(&text, "paper.toml").unwrap_err();
+        let e = e.first().unwrap();
         assert!(e.key.starts_with("target.segments"), "{e}");
         assert!(e.reason.contains("speed"), "{e}");
         let text = with("duration_s = 43.0", "duration_s = 0.0");
         let e = Scenario::parse(&text, "paper.toml").unwrap_err();
+        let e = e.first().unwrap();
         assert!(e.key.starts_with("target.segments[") && e.key.ends_with("].duration_s"), "{e}");
     }
 

@@ -19,7 +19,7 @@
 use nalgebra::Vector2;
 use serde::{Deserialize, Serialize};
 
-use crate::config::{ConfigError, Validate};
+use crate::config::{ConfigError, ConfigErrors, Validate};
 
 /// Below this speed the heading is held rather than taken from the velocity.
 pub const HEADING_MIN_SPEED_MPS: f64 = 0.05;
@@ -65,8 +65,15 @@ impl Segment {
 }
 
 impl Validate for Segment {
-    fn validate(&self, key: &str) -> Result<(), ConfigError> {
-        ConfigError::positive(key, "duration_s", self.duration_s())?;
+    fn check(&self, key: &str, errors: &mut ConfigErrors) {
+        errors.check(ConfigError::positive(key, "duration_s", self.duration_s()));
+        errors.check(self.check_motion(key));
+    }
+}
+
+impl Segment {
+    /// The motion's own numbers (one problem at most: the kinds are exclusive).
+    fn check_motion(&self, key: &str) -> Result<(), ConfigError> {
         match *self {
             Segment::ConstantVelocity { .. } => Ok(()),
             Segment::ConstantAcceleration { accel_ne_mps2, along_mps2, .. } => match (accel_ne_mps2, along_mps2) {

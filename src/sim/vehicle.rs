@@ -24,7 +24,7 @@
 use nalgebra::{UnitQuaternion, Vector2, Vector3};
 use serde::{Deserialize, Serialize};
 
-use crate::config::{ConfigError, Validate};
+use crate::config::{ConfigError, ConfigErrors, Validate};
 use crate::controller::Setpoint;
 use crate::geometry::{wrap_pi, VehicleState};
 
@@ -87,18 +87,18 @@ mod defaults {
 }
 
 impl Validate for VehicleConfig {
-    fn validate(&self, key: &str) -> Result<(), ConfigError> {
+    fn check(&self, key: &str, errors: &mut ConfigErrors) {
         for (i, v) in self.position_ned_m.iter().enumerate() {
-            ConfigError::finite(key, &format!("position_ned_m[{i}]"), *v)?;
+            errors.check(ConfigError::finite(key, &format!("position_ned_m[{i}]"), *v));
         }
-        ConfigError::finite(key, "yaw_deg", self.yaw_deg)?;
-        ConfigError::positive(key, "velocity_tau_s", self.velocity_tau_s)?;
-        ConfigError::positive(key, "accel_max_mps2", self.accel_max_mps2)?;
-        ConfigError::positive(key, "vert_accel_max_mps2", self.vert_accel_max_mps2)?;
-        ConfigError::positive(key, "attitude_tau_s", self.attitude_tau_s)?;
-        ConfigError::in_range(key, "tilt_max_deg", self.tilt_max_deg, 1.0, 60.0)?;
-        ConfigError::positive(key, "yaw_rate_tau_s", self.yaw_rate_tau_s)?;
-        ConfigError::positive(key, "yaw_rate_max_dps", self.yaw_rate_max_dps)
+        errors.check(ConfigError::finite(key, "yaw_deg", self.yaw_deg));
+        errors.check(ConfigError::positive(key, "velocity_tau_s", self.velocity_tau_s));
+        errors.check(ConfigError::positive(key, "accel_max_mps2", self.accel_max_mps2));
+        errors.check(ConfigError::positive(key, "vert_accel_max_mps2", self.vert_accel_max_mps2));
+        errors.check(ConfigError::positive(key, "attitude_tau_s", self.attitude_tau_s));
+        errors.check(ConfigError::in_range(key, "tilt_max_deg", self.tilt_max_deg, 1.0, 60.0));
+        errors.check(ConfigError::positive(key, "yaw_rate_tau_s", self.yaw_rate_tau_s));
+        errors.check(ConfigError::positive(key, "yaw_rate_max_dps", self.yaw_rate_max_dps));
     }
 }
 
@@ -203,8 +203,8 @@ mod tests {
         v: VehicleConfig,
     }
     impl Validate for Wrapper {
-        fn validate(&self, _key: &str) -> Result<(), ConfigError> {
-            self.v.validate("v")
+        fn check(&self, _key: &str, errors: &mut ConfigErrors) {
+            self.v.check("v", errors);
         }
     }
 

@@ -27,7 +27,7 @@ use nalgebra::{Rotation3, Vector3};
 use serde::{Deserialize, Serialize};
 
 use crate::camera::{BoxPx, Intrinsics};
-use crate::config::{ConfigError, Validate};
+use crate::config::{ConfigError, ConfigErrors, Validate};
 use crate::geometry::{CameraMount, VehicleState};
 use crate::sim::rng::Rng;
 use crate::sim::trajectory::TargetState;
@@ -48,10 +48,10 @@ pub struct BoxSize {
 }
 
 impl Validate for BoxSize {
-    fn validate(&self, key: &str) -> Result<(), ConfigError> {
-        ConfigError::positive(key, "length_m", self.length_m)?;
-        ConfigError::positive(key, "width_m", self.width_m)?;
-        ConfigError::positive(key, "height_m", self.height_m)
+    fn check(&self, key: &str, errors: &mut ConfigErrors) {
+        errors.check(ConfigError::positive(key, "length_m", self.length_m));
+        errors.check(ConfigError::positive(key, "width_m", self.width_m));
+        errors.check(ConfigError::positive(key, "height_m", self.height_m));
     }
 }
 
@@ -166,27 +166,27 @@ fn default_min_size_px() -> f64 {
 }
 
 impl Validate for DetectorConfig {
-    fn validate(&self, key: &str) -> Result<(), ConfigError> {
-        ConfigError::non_negative(key, "edge_noise_px", self.edge_noise_px)?;
-        ConfigError::in_range(key, "dropout", self.dropout, 0.0, 1.0)?;
+    fn check(&self, key: &str, errors: &mut ConfigErrors) {
+        errors.check(ConfigError::non_negative(key, "edge_noise_px", self.edge_noise_px));
+        errors.check(ConfigError::in_range(key, "dropout", self.dropout, 0.0, 1.0));
         for (i, o) in self.occlusions.iter().enumerate() {
-            ConfigError::non_negative(key, &format!("occlusions[{i}][0]"), o[0])?;
-            ConfigError::positive(key, &format!("occlusions[{i}][1]"), o[1])?;
+            errors.check(ConfigError::non_negative(key, &format!("occlusions[{i}][0]"), o[0]));
+            errors.check(ConfigError::positive(key, &format!("occlusions[{i}][1]"), o[1]));
         }
         if let Some(r) = &self.random_occlusions {
             let k = ConfigError::key(key, "random_occlusions");
-            ConfigError::non_negative(&k, "start_s", r.start_s)?;
+            errors.check(ConfigError::non_negative(&k, "start_s", r.start_s));
             for (name, range) in [("gap_s", r.gap_s), ("duration_s", r.duration_s)] {
                 if !(range[0].is_finite() && range[0] > 0.0 && range[1] >= range[0] && range[1].is_finite()) {
-                    return Err(ConfigError::new(
+                    errors.push(ConfigError::new(
                         ConfigError::key(&k, name),
                         format!("must be [min, max] with 0 < min ≤ max, got {range:?}"),
                     ));
                 }
             }
         }
-        ConfigError::in_range(key, "min_visible_fraction", self.min_visible_fraction, 0.0, 1.0)?;
-        ConfigError::non_negative(key, "min_size_px", self.min_size_px)
+        errors.check(ConfigError::in_range(key, "min_visible_fraction", self.min_visible_fraction, 0.0, 1.0));
+        errors.check(ConfigError::non_negative(key, "min_size_px", self.min_size_px));
     }
 }
 
