@@ -23,6 +23,7 @@ pub mod flight;
 pub mod fuzz;
 pub mod geometry;
 pub mod link;
+pub mod out_dir;
 pub mod plot;
 pub mod replay;
 pub mod report;

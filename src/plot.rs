@@ -1,6 +1,7 @@
 //! Hand-written SVG line charts, enough for the paper's figures and the flight report: a few
 //! series per panel, axes with round ticks (or named ticks, for a state timeline), a legend on
-//! its own background, optionally an equal-aspect (map) panel. `boxtrack sim` writes these as
+//! its own background in a corner or, for many overlaid series, under the plot where it
+//! covers nothing, optionally an equal-aspect (map) panel. `boxtrack sim` writes these as
 //! files (`sim::record`), `boxtrack report` inlines them in its HTML page (`report`).
 //!
 //! Owns: turning series of points into SVG text. Must never: do I/O (the caller writes the
@@ -31,6 +32,18 @@ impl Series {
     }
 }
 
+/// Where a panel's legend goes.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub enum Legend {
+    /// Top right inside the plot, on a translucent white box: for a few series, whose top
+    /// right corner is usually empty.
+    #[default]
+    Inside,
+    /// Under the plot, outside the data (the panel grows by its rows): for series overlaid
+    /// across the whole plot, where any corner would hide some of them.
+    Below,
+}
+
 /// One panel: axes, labels and its series.
 #[derive(Debug, Clone, Default)]
 pub struct Panel {
@@ -43,12 +56,38 @@ pub struct Panel {
     /// Named y ticks (value, label) instead of numeric ones, e.g. the states of a timeline.
     /// Empty: numeric ticks.
     pub y_ticks: Vec<(f64, String)>,
+    pub legend: Legend,
 }
 
 impl Panel {
     /// Whether any series has at least one finite point.
     pub fn has_data(&self) -> bool {
         self.series.iter().any(|s| s.points.iter().any(|p| p.0.is_finite() && p.1.is_finite()))
+    }
+
+    /// The series the legend names.
+    fn named(&self) -> Vec<&Series> {
+        self.series.iter().filter(|s| !s.name.is_empty()).collect()
+    }
+
+    /// Width (px) of one legend entry: the swatch, then the longest name.
+    fn legend_entry_w(&self) -> f64 {
+        40.0 + 7.0 * self.named().iter().map(|s| s.name.chars().count()).max().unwrap_or(0) as f64
+    }
+
+    /// Legend entries per row and rows, when the legend is below the plot.
+    fn legend_grid(&self) -> (usize, usize) {
+        let n = self.named().len();
+        let per_row = (((PANEL_W - MARGIN_L - MARGIN_R) / self.legend_entry_w()).floor() as usize).max(1);
+        (per_row, n.div_ceil(per_row))
+    }
+
+    /// The panel's height in the document (px).
+    fn height(&self) -> f64 {
+        match self.legend {
+            Legend::Inside => PANEL_H,
+            Legend::Below => PANEL_H + LEGEND_ROW_H * self.legend_grid().1 as f64 + LEGEND_GAP,
+        }
     }
 }
 
@@ -61,6 +100,9 @@ const MARGIN_L: f64 = 110.0;
 const MARGIN_R: f64 = 20.0;
 const MARGIN_T: f64 = 34.0;
 const MARGIN_B: f64 = 46.0;
+/// One row of a legend (px), and the gap above a legend under the plot.
+const LEGEND_ROW_H: f64 = 16.0;
+const LEGEND_GAP: f64 = 6.0;
 
 /// Panels stacked vertically in one SVG document.
 pub fn render(panels: &[Panel]) -> String {
@@ -70,15 +112,17 @@ pub fn render(panels: &[Panel]) -> String {
 /// As `render`, with `id_prefix` before the document's element ids, so several SVGs can be
 /// inlined in one HTML page without their clip paths colliding.
 pub fn render_with_ids(panels: &[Panel], id_prefix: &str) -> String {
-    let height = PANEL_H * panels.len() as f64;
+    let height: f64 = panels.iter().map(Panel::height).sum();
     let mut s = String::new();
     let _ = writeln!(
         s,
         r#"<svg xmlns="http://www.w3.org/2000/svg" width="{PANEL_W}" height="{height}" viewBox="0 0 {PANEL_W} {height}" font-family="sans-serif" font-size="12">"#
     );
     let _ = writeln!(s, r#"<rect width="100%" height="100%" fill="white"/>"#);
-    for (i, p) in panels.iter().enumerate() {
-        render_panel(&mut s, p, i as f64 * PANEL_H, id_prefix);
+    let mut y_off = 0.0;
+    for p in panels {
+        render_panel(&mut s, p, y_off, id_prefix);
+        y_off += p.height();
     }
     s.push_str("</svg>\n");
     s
@@ -213,26 +257,46 @@ fn render_panel(s: &mut String, p: &Panel, y_off: f64, id_prefix: &str) {
             let _ = writeln!(s, r##"<circle cx="{:.1}" cy="{:.1}" r="4" fill="{}" clip-path="url(#{clip})"/>"##, px(x), py(y), series.colour);
         }
     }
-    // Legend, top right, on a translucent white box so it does not hide the data under it.
-    let named: Vec<&Series> = p.series.iter().filter(|s| !s.name.is_empty()).collect();
-    if !named.is_empty() {
-        let lw = 40.0 + 7.0 * named.iter().map(|s| s.name.chars().count()).max().unwrap_or(0) as f64;
-        let _ = writeln!(
-            s,
-            r##"<rect x="{:.1}" y="{:.1}" width="{lw:.1}" height="{:.1}" fill="white" fill-opacity="0.85" stroke="#bbb"/>"##,
-            x0 + w - lw - 6.0,
-            y0 + 4.0,
-            16.0 * named.len() as f64 + 6.0
-        );
+    match p.legend {
+        Legend::Inside => legend_inside(s, p, x0, y0, w),
+        Legend::Below => legend_below(s, p, x0, y_off + PANEL_H + LEGEND_GAP),
     }
-    let lw = 40.0 + 7.0 * named.iter().map(|s| s.name.chars().count()).max().unwrap_or(0) as f64;
+}
+
+/// Top right, on a mostly opaque white box, so lines under it do not run through the text.
+fn legend_inside(s: &mut String, p: &Panel, x0: f64, y0: f64, w: f64) {
+    let named = p.named();
+    if named.is_empty() {
+        return;
+    }
+    let lw = p.legend_entry_w();
+    let _ = writeln!(
+        s,
+        r##"<rect x="{:.1}" y="{:.1}" width="{lw:.1}" height="{:.1}" fill="white" fill-opacity="0.85" stroke="#bbb"/>"##,
+        x0 + w - lw - 6.0,
+        y0 + 4.0,
+        LEGEND_ROW_H * named.len() as f64 + 6.0
+    );
     for (i, series) in named.into_iter().enumerate() {
-        let ly = y0 + 18.0 + 16.0 * i as f64;
-        let lx = x0 + w - lw;
-        let dash = if series.dashed { r#" stroke-dasharray="6 4""# } else { "" };
-        let _ = writeln!(s, r##"<line x1="{lx}" y1="{:.1}" x2="{:.1}" y2="{:.1}" stroke="{}" stroke-width="2"{dash}/>"##, ly - 4.0, lx + 24.0, ly - 4.0, series.colour);
-        let _ = writeln!(s, r##"<text x="{:.1}" y="{ly:.1}">{}</text>"##, lx + 30.0, escape(&series.name));
+        legend_entry(s, series, x0 + w - lw, y0 + 18.0 + LEGEND_ROW_H * i as f64);
     }
+}
+
+/// Rows of entries from `top` down, under the x axis label: outside the plot area.
+fn legend_below(s: &mut String, p: &Panel, x0: f64, top: f64) {
+    let (per_row, _) = p.legend_grid();
+    let lw = p.legend_entry_w();
+    for (i, series) in p.named().into_iter().enumerate() {
+        let (row, col) = (i / per_row, i % per_row);
+        legend_entry(s, series, x0 + lw * col as f64, top + 12.0 + LEGEND_ROW_H * row as f64);
+    }
+}
+
+/// One entry: a swatch of the line's stroke, then its name; `ly` is the text's baseline.
+fn legend_entry(s: &mut String, series: &Series, lx: f64, ly: f64) {
+    let dash = if series.dashed { r#" stroke-dasharray="6 4""# } else { "" };
+    let _ = writeln!(s, r##"<line x1="{lx:.1}" y1="{:.1}" x2="{:.1}" y2="{:.1}" stroke="{}" stroke-width="2"{dash}/>"##, ly - 4.0, lx + 24.0, ly - 4.0, series.colour);
+    let _ = writeln!(s, r##"<text x="{:.1}" y="{ly:.1}">{}</text>"##, lx + 30.0, escape(&series.name));
 }
 
 #[cfg(test)]
@@ -259,6 +323,7 @@ mod tests {
             equal_aspect: false,
             series: vec![Series::new("truth", "black", false, pts), Series::new("estimate", "red", true, gap)],
             y_ticks: Vec::new(),
+            legend: Legend::Inside,
         };
         let svg = render(&[p.clone(), Panel { equal_aspect: true, ..p }]);
         assert!(svg.starts_with("<svg") && svg.trim_end().ends_with("</svg>"));

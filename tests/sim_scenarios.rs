@@ -1,6 +1,7 @@
 //! Scenario files and the `boxtrack sim` command line: every built-in parses and loads by
 //! name, a file with a mistake names the key, and `--json` prints exactly one JSON object with
-//! the documented metrics, the same for the same seed.
+//! the documented metrics, the same for the same seed; `--out` holds only the last run's files,
+//! and `--compare` plots its variants side by side.
 
 use std::path::PathBuf;
 use std::process::Command;
@@ -82,4 +83,85 @@ fn files_are_written_to_out() {
     }
     let csv = std::fs::read_to_string(out_dir.join("timeseries.csv")).unwrap();
     assert_eq!(csv.lines().count(), 1 + 100, "header + one row per tick");
+}
+
+/// The regular files under `dir`, relative, sorted.
+fn files_under(dir: &std::path::Path) -> Vec<String> {
+    fn walk(root: &std::path::Path, dir: &std::path::Path, out: &mut Vec<String>) {
+        for e in std::fs::read_dir(dir).unwrap() {
+            let p = e.unwrap().path();
+            if p.is_dir() {
+                walk(root, &p, out);
+            } else {
+                out.push(p.strip_prefix(root).unwrap().display().to_string());
+            }
+        }
+    }
+    let mut out = Vec::new();
+    walk(dir, dir, &mut out);
+    out.sort();
+    out
+}
+
+/// (top, bottom) of every plot area (`<rect … fill="none" stroke="#444"/>`) of an SVG.
+fn plot_areas(svg: &str) -> Vec<(f64, f64)> {
+    let attr = |tag: &str, name: &str| -> f64 {
+        tag.split(&format!(" {name}=\"")).nth(1).unwrap().split('"').next().unwrap().parse().unwrap()
+    };
+    svg.lines().filter(|l| l.starts_with("<rect") && l.contains(r##"stroke="#444""##)).map(|l| (attr(l, "y"), attr(l, "y") + attr(l, "height"))).collect()
+}
+
+#[test]
+fn compare_writes_only_fresh_files_and_plots_the_variants_side_by_side() {
+    const SINGLE_RUN: [&str; 5] = ["metrics.json", "position_error.svg", "timeseries.csv", "trajectory_xy.svg", "velocity_xy.svg"];
+    let dir = std::env::temp_dir().join(format!("boxtrack-sim-compare-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    std::fs::write(dir.join("notes.txt"), "the user's").unwrap();
+    let out = dir.to_str().unwrap();
+    let sim = |extra: &[&str]| sim_json(&[&["--duration", "3", "--json", "--out", out], extra].concat());
+
+    // GIVEN a plain run's files.
+    sim(&[]);
+    let plain = files_under(&dir);
+    for f in SINGLE_RUN {
+        assert!(plain.contains(&f.to_owned()), "{f} not in {plain:?}");
+    }
+    // WHEN --compare runs into the same directory.
+    sim(&["--compare"]);
+    let compared = files_under(&dir);
+    // THEN none of the plain run's files is left; the user's file is; each variant has its own.
+    for f in SINGLE_RUN {
+        assert!(!compared.contains(&f.to_owned()), "stale {f} left in {compared:?}");
+    }
+    assert_eq!(std::fs::read_to_string(dir.join("notes.txt")).unwrap(), "the user's");
+    let variant_csvs: Vec<&String> = compared.iter().filter(|f| f.ends_with("/timeseries.csv")).collect();
+    assert_eq!(variant_csvs.len(), 4, "{compared:?}");
+
+    // AND one figure of the variants: two panels, four lines each with data, every legend
+    // entry outside every plot area.
+    let svg = std::fs::read_to_string(dir.join("compare.svg")).unwrap();
+    let areas = plot_areas(&svg);
+    assert_eq!(areas.len(), 2, "{svg}");
+    let lines_with_data = svg.lines().filter(|l| l.starts_with("<path d=\"M")).count();
+    assert_eq!(lines_with_data, 8, "4 variants × 2 panels");
+    for label in ["adaptive-Q level", "constant-Q level", "adaptive-Q camera", "constant-Q camera"] {
+        let ys: Vec<f64> = svg
+            .lines()
+            .filter(|l| l.starts_with("<text") && l.ends_with(&format!(">{label}</text>")))
+            .map(|l| l.split(" y=\"").nth(1).unwrap().split('"').next().unwrap().parse().unwrap())
+            .collect();
+        assert_eq!(ys.len(), 2, "{label}: one legend entry per panel");
+        for y in ys {
+            assert!(areas.iter().all(|(top, bottom)| y < *top || y - 12.0 > *bottom), "{label} at y {y} is inside a plot {areas:?}");
+        }
+    }
+
+    // AND a plain run after it leaves no variant directory or comparison behind.
+    sim(&[]);
+    let again = files_under(&dir);
+    let mut expected: Vec<String> = SINGLE_RUN.iter().map(|f| f.to_string()).chain(["boxtrack-files.txt".into(), "notes.txt".into()]).collect();
+    expected.sort();
+    assert_eq!(again, expected);
+    assert_eq!(std::fs::read_dir(&dir).unwrap().filter(|e| e.as_ref().unwrap().path().is_dir()).count(), 0);
 }

@@ -3,10 +3,13 @@
 //! Prints a metrics table (or, with `--json`, exactly one JSON object on stdout and nothing
 //! else), and writes the time series (`timeseries.csv`) and the paper-style figures (SVG) to
 //! `--out`. Several seeds (`--seeds 1-5`) give one row per seed and their mean; `--compare`
-//! runs adaptive vs constant Q in the level and the camera frame on the same seeds.
+//! runs adaptive vs constant Q in the level and the camera frame on the same seeds, writes
+//! each variant's files to its own sub-directory and the variants' errors overlaid in one
+//! figure (`record::COMPARISON_FIGURE`). `--out` holds only the last run's files: what the
+//! run before wrote there is removed first, and nothing else is (`out_dir`).
 
 use std::io::{IsTerminal, Write};
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::{bail, Context};
@@ -15,6 +18,7 @@ use serde::Serialize;
 use crate::controller::DofSet;
 use crate::estimator::config::Shape;
 use crate::geometry::Frame;
+use crate::out_dir::OutDir;
 use crate::sim::closed_loop::{run, RunOutput, Variant};
 use crate::sim::metrics::{anees_band, Metrics};
 use crate::sim::record;
@@ -150,8 +154,14 @@ pub fn main(args: Args) -> anyhow::Result<()> {
         vec![base]
     };
 
+    let mut out_dir = match args.no_files {
+        true => None,
+        false => Some(OutDir::open(&args.out).with_context(|| format!("preparing {}", args.out.display()))?),
+    };
     let mut progress = Progress::new(variants.len() * seeds.len());
     let mut results = Vec::new();
+    // The first seed's samples of each variant, for the comparison figure.
+    let mut first_runs: Vec<(String, Vec<crate::sim::metrics::Sample>)> = Vec::new();
     for v in &variants {
         let mut outputs: Vec<RunOutput> = Vec::new();
         for &seed in &seeds {
@@ -160,13 +170,21 @@ pub fn main(args: Args) -> anyhow::Result<()> {
             outputs.push(out);
         }
         let label = v.label(&outputs[0].setup.estimator);
-        if !args.no_files {
-            let dir = if variants.len() > 1 { args.out.join(slug(&label)) } else { args.out.clone() };
-            write_files(&dir, &outputs[0], &format!("{} seed {} ({label})", scenario.name, outputs[0].setup.seed))?;
+        if let Some(dir) = out_dir.as_mut() {
+            let prefix = if variants.len() > 1 { format!("{}/", slug(&label)) } else { String::new() };
+            write_files(dir, &prefix, &outputs[0], &format!("{} seed {} ({label})", scenario.name, outputs[0].setup.seed))?;
         }
-        results.push(summarise_variant(label, &outputs, scenario.metrics.settle_s));
+        results.push(summarise_variant(label.clone(), &outputs, scenario.metrics.settle_s));
+        if variants.len() > 1 {
+            first_runs.push((label, outputs.swap_remove(0).samples));
+        }
     }
     progress.finish();
+    if let Some(dir) = out_dir.as_mut().filter(|_| !first_runs.is_empty()) {
+        let runs: Vec<(&str, &[crate::sim::metrics::Sample])> = first_runs.iter().map(|(l, s)| (l.as_str(), s.as_slice())).collect();
+        let title = format!("{} seed {}", scenario.name, seeds[0]);
+        dir.write(record::COMPARISON_FIGURE, &record::comparison_figure(&runs, &title)).context("writing the comparison figure")?;
+    }
 
     if args.json {
         let stdout = std::io::stdout();
@@ -196,11 +214,11 @@ fn slug(label: &str) -> String {
     label.chars().map(|c| if c.is_ascii_alphanumeric() { c.to_ascii_lowercase() } else { '-' }).collect()
 }
 
-fn write_files(dir: &Path, out: &RunOutput, title: &str) -> anyhow::Result<()> {
-    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-    let write = |name: &str, text: &str| {
-        let path = dir.join(name);
-        std::fs::write(&path, text).with_context(|| format!("writing {}", path.display()))
+/// One run's CSV, figures and metrics, named `prefix` + file name in `dir`.
+fn write_files(dir: &mut OutDir, prefix: &str, out: &RunOutput, title: &str) -> anyhow::Result<()> {
+    let mut write = |name: &str, text: &str| {
+        let name = format!("{prefix}{name}");
+        dir.write(&name, text).map(|_| ()).with_context(|| format!("writing {name}"))
     };
     write("timeseries.csv", &record::csv(&out.samples))?;
     for (name, svg) in record::figures(&out.samples, title) {

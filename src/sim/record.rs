@@ -1,5 +1,6 @@
 //! A run's outputs as text: the time-series CSV and the SVG figures (the paper's three:
-//! trajectory in the plane, velocity in X and Y, position error over time).
+//! trajectory in the plane, velocity in N and E, position error over time), and the figure of
+//! `sim --compare`: every variant's errors over time overlaid.
 //!
 //! Owns: the CSV's columns and the figures' content. Must never: write files (the command
 //! does), or compute a metric (that is `metrics`).
@@ -7,7 +8,7 @@
 use std::fmt::Write;
 
 use crate::sim::metrics::Sample;
-use crate::sim::plot::{render, Panel, Series};
+use crate::sim::plot::{render, Legend, Panel, Series};
 
 /// Columns of the CSV, in order.
 pub const CSV_COLUMNS: &[&str] = &[
@@ -154,4 +155,40 @@ pub fn figures(samples: &[Sample], title: &str) -> Vec<(&'static str, String)> {
         ("velocity_xy.svg", render(&[vel(0, "N"), vel(1, "E")])),
         ("position_error.svg", render(&[err, dist])),
     ]
+}
+
+/// One line colour per variant of `sim --compare` (four variants; more cycle).
+const VARIANT_COLOURS: &[&str] = &["#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b"];
+
+/// The file `sim --compare` writes the comparison to, next to the variants' directories.
+pub const COMPARISON_FIGURE: &str = "compare.svg";
+
+/// The variants side by side: each one's position error (% of range) and horizontal velocity
+/// error (m/s) over time, overlaid on the same axes, the legend under each plot (four lines
+/// across the whole plot leave no corner free). `variants` are (label, samples of one run).
+pub fn comparison_figure(variants: &[(&str, &[Sample])], title: &str) -> String {
+    let panel = |what: &str, y_label: &str, value: fn(&Sample) -> Option<f64>| Panel {
+        title: format!("{title}: {what}"),
+        x_label: "t (s)".into(),
+        y_label: y_label.into(),
+        series: variants
+            .iter()
+            .enumerate()
+            .map(|(i, (label, samples))| {
+                let colour = VARIANT_COLOURS[i % VARIANT_COLOURS.len()];
+                Series::new(label, colour, false, series_of(samples, |s| value(s).map(|v| (s.t_s, v))))
+            })
+            .collect(),
+        legend: Legend::Below,
+        ..Panel::default()
+    };
+    render(&[
+        panel("position error of the target centre", "error (% of range)", Sample::pos_err_pct),
+        panel("horizontal velocity error |v̂ − v| (N, E)", "velocity error (m/s)", horizontal_velocity_error_mps),
+    ])
+}
+
+/// |v̂ − v| over N and E (m/s), when there is an estimate.
+fn horizontal_velocity_error_mps(s: &Sample) -> Option<f64> {
+    s.est_v_ned_mps.map(|v| (v - s.truth_v_ned_mps).xy().norm())
 }
