@@ -43,7 +43,7 @@ fn a_file_with_a_mistake_names_the_key() {
         assert!(paper_text().contains(from), "fixture `{from}`");
         let path = temp_file("bad.toml", &paper_text().replacen(from, to, 1));
         match Scenario::load(path.to_str().unwrap()) {
-            Err(ScenarioError::Config { source, .. }) => assert_eq!(source.keys(), [key], "{source}"),
+            Err(ScenarioError::Config { errors, .. }) => assert_eq!(errors.keys(), [key], "{errors}"),
             other => panic!("{key}: expected a config error, got {other:?}"),
         }
     }
@@ -83,6 +83,14 @@ fn files_are_written_to_out() {
     }
     let csv = std::fs::read_to_string(out_dir.join("timeseries.csv")).unwrap();
     assert_eq!(csv.lines().count(), 1 + 100, "header + one row per tick");
+    // The axes are north and east, named N/E as the scenario text names them (never X/Y).
+    let xy = std::fs::read_to_string(out_dir.join("trajectory_xy.svg")).unwrap();
+    assert!(xy.contains(">E (m)</text>") && xy.contains(">N (m)</text>"), "{xy}");
+    let vel = std::fs::read_to_string(out_dir.join("velocity_xy.svg")).unwrap();
+    assert!(vel.contains(">v_N (m/s)</text>") && vel.contains(">v_E (m/s)</text>"), "{vel}");
+    for svg in [&xy, &vel] {
+        assert!(!svg.contains("(X)") && !svg.contains("(Y)") && !svg.contains("X (m)"), "{svg}");
+    }
 }
 
 /// The regular files under `dir`, relative, sorted.
@@ -164,4 +172,21 @@ fn compare_writes_only_fresh_files_and_plots_the_variants_side_by_side() {
     expected.sort();
     assert_eq!(again, expected);
     assert_eq!(std::fs::read_dir(&dir).unwrap().filter(|e| e.as_ref().unwrap().path().is_dir()).count(), 0);
+}
+
+#[test]
+fn a_scenario_file_with_two_mistakes_lists_both_once_with_their_lines() {
+    let text = paper_text().replacen("edge_noise_px = 2.0", "edge_noise_px = -2.0\nedge_nosie = 1", 1);
+    let line = text.lines().position(|l| l == "edge_noise_px = -2.0").unwrap() + 1;
+    let path = temp_file("two-mistakes.toml", &text);
+    let p = path.to_str().unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_boxtrack")).args(["sim", "--scenario", p, "--no-files"]).output().unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    let range = format!("{p}: line {line}, column 17: `detector.edge_noise_px`: must be a finite number ≥ 0, got -2");
+    let unknown = format!("{p}: line {}, column 1: `detector.edge_nosie`: unknown field `edge_nosie`", line + 1);
+    assert!(err.contains(&format!("2 problems in {p}")), "{err}");
+    assert_eq!(err.matches(&range).count(), 1, "{err}");
+    assert_eq!(err.matches(&unknown).count(), 1, "{err}");
+    assert_eq!(err.matches("edge_nosie").count(), 2, "named once in the key, once in the reason: {err}");
 }

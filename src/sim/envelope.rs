@@ -215,7 +215,7 @@ pub fn grid_with(filter: Option<&str>, duration_cap_s: f64, tuning: Option<&toml
     if let Some(t) = tuning {
         if let Some(k) = t.keys().find(|k| *k != "estimator" && *k != "controller") {
             let source = crate::config::ConfigError::new(k.clone(), "a tuning file holds only [estimator] and [controller]");
-            return Err(ScenarioError::Config { what: "--tuning".into(), source: source.into() });
+            return Err(ScenarioError::Config { what: "--tuning".into(), errors: source.into() });
         }
     }
     let mut cells = Vec::new();
@@ -224,7 +224,7 @@ pub fn grid_with(filter: Option<&str>, duration_cap_s: f64, tuning: Option<&toml
             None => Scenario::load(name)?,
             Some(t) => {
                 let text = BUILTIN.iter().find(|(n, _)| n == name).map(|(_, text)| *text).expect("a built-in");
-                let config = |source| ScenarioError::Config { what: format!("`{name}` with --tuning"), source };
+                let config = |errors| ScenarioError::Config { what: format!("`{name}` with --tuning"), errors };
                 let mut doc: toml::Table = text.parse().map_err(|e: toml::de::Error| config(crate::config::ConfigError::new(*name, e.to_string()).into()))?;
                 merge(&mut doc, t);
                 let merged = toml::to_string(&doc).expect("a table prints");

@@ -226,8 +226,10 @@ pub enum ScenarioError {
     NotFound { name: String, builtins: String },
     #[error("reading scenario {path}: {source}")]
     Io { path: String, source: std::io::Error },
-    #[error("scenario {}", .source.report(.what))]
-    Config { what: String, source: ConfigErrors },
+    /// Every problem of the file (not a `source`: the message lists them already, and an
+    /// error chain would print them twice).
+    #[error("bad scenario: {}", .errors.report(.what))]
+    Config { what: String, errors: ConfigErrors },
 }
 
 impl Scenario {
@@ -239,7 +241,7 @@ impl Scenario {
     /// A built-in scenario by name, or a file by path (a built-in name wins).
     pub fn load(name_or_path: &str) -> Result<(Self, Source), ScenarioError> {
         if let Some((name, text)) = BUILTIN.iter().find(|(n, _)| *n == name_or_path) {
-            let s = Self::parse(text, name).map_err(|source| ScenarioError::Config { what: format!("`{name}` (built-in)"), source })?;
+            let s = Self::parse(text, name).map_err(|errors| ScenarioError::Config { what: format!("`{name}` (built-in)"), errors })?;
             return Ok((s, Source::Builtin(name)));
         }
         let path = std::path::Path::new(name_or_path);
@@ -251,7 +253,7 @@ impl Scenario {
         }
         let text = std::fs::read_to_string(path).map_err(|source| ScenarioError::Io { path: path.display().to_string(), source })?;
         let s = Self::parse(&text, &path.display().to_string())
-            .map_err(|source| ScenarioError::Config { what: path.display().to_string(), source })?;
+            .map_err(|errors| ScenarioError::Config { what: path.display().to_string(), errors })?;
         Ok((s, Source::File(path.to_owned())))
     }
 
