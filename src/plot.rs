@@ -335,6 +335,30 @@ mod tests {
     }
 
     #[test]
+    fn a_legend_inside_sits_on_a_background_drawn_over_the_lines() {
+        let p = Panel { series: vec![Series::new("truth", "black", false, vec![(0.0, 0.0), (1.0, 1.0)])], ..Panel::default() };
+        let svg = render(&[p]);
+        let background = svg.find(r#"fill="white" fill-opacity="#).expect("a legend background");
+        assert!(background > svg.rfind("<path").unwrap(), "the background must come after (over) the lines");
+        assert!(svg.find(">truth</text>").unwrap() > background, "and the names over the background");
+    }
+
+    #[test]
+    fn a_legend_below_is_under_the_plot_area_and_the_panel_grows_for_it() {
+        let series: Vec<Series> = (0..5).map(|i| Series::new(&format!("variant {i}"), "black", false, vec![(0.0, 0.0), (1.0, i as f64)])).collect();
+        let p = Panel { series, legend: Legend::Below, ..Panel::default() };
+        let (per_row, rows) = p.legend_grid();
+        assert!(per_row >= 1 && rows * per_row >= 5 && (rows - 1) * per_row < 5);
+        let svg = render(&[p.clone(), p]);
+        let height = PANEL_H + LEGEND_ROW_H * rows as f64 + LEGEND_GAP;
+        assert!(svg.contains(&format!(r#"height="{}""#, 2.0 * height)), "two panels, each grown by its legend");
+        let bottom_of_first_plot = PANEL_H - MARGIN_B;
+        let first = svg.find(">variant 0</text>").unwrap();
+        let y: f64 = svg[..first].rsplit(" y=\"").next().unwrap().split('"').next().unwrap().parse().unwrap();
+        assert!(y - 12.0 > bottom_of_first_plot && y < height, "baseline {y} not between the plot and the next panel");
+    }
+
+    #[test]
     fn equal_aspect_gives_equal_scales() {
         // A 100 × 10 rectangle: the y range must be widened so that 1 m is the same size.
         let p = Panel {

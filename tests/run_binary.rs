@@ -204,7 +204,7 @@ fn run_without_an_autopilot_says_it_waits_in_plain_text() {
     // Nobody listens on this port: boxtrack waits, and says so; stderr is a pipe, so no colour.
     let _ = std::fs::remove_file(scratch().join("waiting.tlog"));
     let port = std::net::UdpSocket::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
-    let child = Command::new(BIN)
+    let mut child = Command::new(BIN)
         .args(["run", "--config", "configs/sitl.toml", "--link", &format!("udpout:127.0.0.1:{port}")])
         .args(["--detections", "udp:127.0.0.1:0", "--tlog", scratch().join("waiting.tlog").to_str().unwrap()])
         .env("BOXTRACK_LOG", "info")
@@ -212,13 +212,32 @@ fn run_without_an_autopilot_says_it_waits_in_plain_text() {
         .stderr(std::process::Stdio::piped())
         .spawn()
         .unwrap();
-    std::thread::sleep(Duration::from_millis(2600));
+    // Every stderr line, as it comes, to this thread: stop the child once it has said it
+    // waits (no sleep standing in for that).
+    let (tx, lines) = std::sync::mpsc::channel::<String>();
+    let stderr = child.stderr.take().unwrap();
+    let reader = std::thread::spawn(move || {
+        use std::io::BufRead;
+        for line in std::io::BufReader::new(stderr).lines().map_while(Result::ok) {
+            let _ = tx.send(line);
+        }
+    });
+    let waiting = format!("waiting for a HEARTBEAT on udpout:127.0.0.1:{port}");
+    let mut err = String::new();
+    let deadline = std::time::Instant::now() + Duration::from_secs(15);
+    while !err.contains(&waiting) {
+        let left = deadline.saturating_duration_since(std::time::Instant::now());
+        match lines.recv_timeout(left) {
+            Ok(line) => err.push_str(&(line + "\n")),
+            Err(e) => panic!("no {waiting:?} within 15 s ({e}): {err}"),
+        }
+    }
     // SAFETY: sending a signal to our own child.
     assert_eq!(unsafe { libc_kill(child.id() as i32, 2) }, 0);
-    let out = child.wait_with_output().unwrap();
-    assert!(out.status.success(), "{out:?}");
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert!(err.contains(&format!("waiting for a HEARTBEAT on udpout:127.0.0.1:{port}")), "{err}");
+    let status = child.wait().unwrap();
+    reader.join().unwrap();
+    err.extend(lines.try_iter().map(|l| l + "\n"));
+    assert!(status.success(), "{status:?}: {err}");
     assert!(!err.contains('\u{1b}'), "ANSI escapes in redirected stderr: {err}");
     // A normal stop is information, and the summary has no Rust Option noise.
     assert!(err.lines().filter(|l| l.contains("boxtrack: stopped")).all(|l| l.contains("INFO")), "{err}");
