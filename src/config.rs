@@ -273,7 +273,9 @@ where
             errors.push(ConfigError { key, reason: e.message().to_owned(), at: offset.map(|o| text_pos(text, o)) });
         }
         let hit = hit?;
-        if !blank_out(&mut remaining, whole_lines(text, hit.span)) {
+        // `|`, not `||`: every span is blanked.
+        let blanked = hit.spans.into_iter().fold(false, |any, span| blank_out(&mut remaining, whole_lines(text, span)) | any);
+        if !blanked {
             return None;
         }
     }
@@ -308,40 +310,64 @@ fn text_pos(text: &str, offset: usize) -> TextPos {
 /// The item a serde problem is in: its dotted key and the bytes to blank to remove it.
 struct Hit {
     key: String,
-    span: Range<usize>,
+    spans: Vec<Range<usize>>,
 }
 
-/// The innermost `key = value` or `[table]` of `table` (under `prefix`) that holds byte
+/// The innermost `key = value` or table of `table` (under `prefix`) that holds byte
 /// `offset`. A value inside an inline table or an array is named by its own key when it has
 /// one, but blanked with the whole `key = …` it is written in.
 fn item_at(table: &dyn TableLike, prefix: &str, offset: usize) -> Option<Hit> {
     table.iter().find_map(|(name, item)| {
         let key = ConfigError::key(prefix, name);
+        let name_span = table.key(name).and_then(|k| k.span());
         match item {
             Item::None => None,
             Item::Value(v) => {
-                let value_span = v.span()?;
-                let start = table.key(name).and_then(|k| k.span()).map_or(value_span.start, |k| k.start);
-                let span = start..value_span.end;
+                let span = written_span(v, name_span)?;
                 span.contains(&offset).then(|| {
                     let inner = v.as_inline_table().and_then(|t| item_at(t, &key, offset));
-                    Hit { key: inner.map_or(key, |h| h.key), span }
+                    Hit { key: inner.map_or(key, |h| h.key), spans: vec![span] }
                 })
             }
-            Item::Table(t) => table_at(t, key, offset),
-            Item::ArrayOfTables(a) => a.iter().enumerate().find_map(|(i, t)| table_at(t, format!("{key}[{i}]"), offset)),
+            Item::Table(t) => table_at(t, key, name_span, offset),
+            Item::ArrayOfTables(a) => a.iter().enumerate().find_map(|(i, t)| table_at(t, format!("{key}[{i}]"), None, offset)),
         }
     })
 }
 
-/// A `[table]`'s own item holding `offset`, or the table itself (its header and values).
-fn table_at(t: &toml_edit::Table, key: String, offset: usize) -> Option<Hit> {
-    if let Some(h) = item_at(t, &key, offset) {
-        return Some(h);
+/// `key = value` as written: from the key (when it has a place) to the end of the value.
+fn written_span(v: &toml_edit::Value, name_span: Option<Range<usize>>) -> Option<Range<usize>> {
+    let value = v.span()?;
+    Some(name_span.map_or(value.start, |k| k.start)..value.end)
+}
+
+/// In a table (a `[header]` one, or made by dotted keys or by a sub-table's header): the item
+/// holding `offset`; or, when `offset` is on the table's name or header, the table itself,
+/// blanked whole (sub-tables included, so `[t.sub]` after a rejected `[t]` is not a second
+/// problem).
+fn table_at(t: &toml_edit::Table, key: String, name_span: Option<Range<usize>>, offset: usize) -> Option<Hit> {
+    let on_name = name_span.is_some_and(|s| s.contains(&offset));
+    let on_header = t.span().filter(|_| !t.is_dotted()).is_some_and(|s| s.contains(&offset));
+    if !on_name {
+        if let Some(h) = item_at(t, &key, offset) {
+            return Some(h);
+        }
     }
-    // A dotted (`a.b = 1`) or implicit table has no header of its own to blank.
-    let span = t.span().filter(|_| !t.is_dotted())?;
-    span.contains(&offset).then_some(Hit { key, span })
+    (on_name || on_header).then(|| Hit { key, spans: table_spans(t) })
+}
+
+/// Everything written for a table: its header and values, and its sub-tables'.
+fn table_spans(t: &toml_edit::Table) -> Vec<Range<usize>> {
+    let mut spans: Vec<Range<usize>> = t.span().filter(|_| !t.is_dotted()).into_iter().collect();
+    for (name, item) in t.iter() {
+        match item {
+            Item::None => {}
+            Item::Value(v) => spans.extend(written_span(v, t.key(name).and_then(|k| k.span()))),
+            Item::Table(sub) => spans.extend(table_spans(sub)),
+            Item::ArrayOfTables(a) => spans.extend(a.iter().flat_map(table_spans)),
+        }
+    }
+    spans
 }
 
 /// `span` widened to whole lines (a TOML item owns its lines: two cannot share one outside
@@ -517,6 +543,16 @@ mod tests {
         // Its sub-table is the same mistake, not a second one.
         let e = errors_of("[ctrl]\ngain = 1.0\n[ctrl.sub]\nx = 1\n[ctl]\ngain = 0\n");
         assert_eq!(places(&e), [("ctrl", 1, 2), ("ctl.gain", 6, 8)], "{e}");
+    }
+
+    #[test]
+    fn a_mistyped_table_made_by_dotted_keys_or_a_sub_table_is_named_alone() {
+        // Dotted keys: `ctrl` is a table no header names.
+        let e = errors_of("ctl.gain = -1\nctrl.x = 1\nctrl.y = 2\n");
+        assert_eq!(places(&e), [("ctl.gain", 1, 12), ("ctrl", 2, 1)], "{e}");
+        // Only a sub-table's header names `ctrl`.
+        let e = errors_of("[ctrl.sub]\nx = 1\n[ctl]\ngain = 0\n");
+        assert_eq!(places(&e), [("ctrl", 1, 2), ("ctl.gain", 4, 8)], "{e}");
     }
 
     #[test]
