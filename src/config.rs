@@ -204,13 +204,6 @@ pub trait Validate {
     /// Records every problem of this section in `errors`, not only the first.
     fn check(&self, key: &str, errors: &mut ConfigErrors);
 
-    /// Every problem, or Ok.
-    fn validate_all(&self, key: &str) -> Result<(), ConfigErrors> {
-        let mut errors = ConfigErrors::default();
-        self.check(key, &mut errors);
-        errors.into_result()
-    }
-
     /// The first problem: for constructors, which refuse on one (files go through
     /// `parse_toml`, which reports them all).
     fn validate(&self, key: &str) -> Result<(), ConfigError> {

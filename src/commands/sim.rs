@@ -20,7 +20,7 @@ use crate::estimator::config::Shape;
 use crate::geometry::Frame;
 use crate::out_dir::OutDir;
 use crate::sim::closed_loop::{run, RunOutput, Variant};
-use crate::sim::metrics::{anees_band, Metrics};
+use crate::sim::metrics::{anees_band, Metrics, Sample};
 use crate::sim::record;
 use crate::sim::scenario::Scenario;
 
@@ -154,14 +154,12 @@ pub fn main(args: Args) -> anyhow::Result<()> {
         vec![base]
     };
 
-    let mut out_dir = match args.no_files {
-        true => None,
-        false => Some(OutDir::open(&args.out).with_context(|| format!("preparing {}", args.out.display()))?),
-    };
+    let mut out_dir =
+        if args.no_files { None } else { Some(OutDir::open(&args.out).with_context(|| format!("preparing {}", args.out.display()))?) };
     let mut progress = Progress::new(variants.len() * seeds.len());
     let mut results = Vec::new();
     // The first seed's samples of each variant, for the comparison figure.
-    let mut first_runs: Vec<(String, Vec<crate::sim::metrics::Sample>)> = Vec::new();
+    let mut first_runs: Vec<(String, Vec<Sample>)> = Vec::new();
     for v in &variants {
         let mut outputs: Vec<RunOutput> = Vec::new();
         for &seed in &seeds {
@@ -175,15 +173,13 @@ pub fn main(args: Args) -> anyhow::Result<()> {
             write_files(dir, &prefix, &outputs[0], &format!("{} seed {} ({label})", scenario.name, outputs[0].setup.seed))?;
         }
         results.push(summarise_variant(label.clone(), &outputs, scenario.metrics.settle_s));
-        if variants.len() > 1 {
+        if variants.len() > 1 && out_dir.is_some() {
             first_runs.push((label, outputs.swap_remove(0).samples));
         }
     }
     progress.finish();
     if let Some(dir) = out_dir.as_mut().filter(|_| !first_runs.is_empty()) {
-        let runs: Vec<(&str, &[crate::sim::metrics::Sample])> = first_runs.iter().map(|(l, s)| (l.as_str(), s.as_slice())).collect();
-        let title = format!("{} seed {}", scenario.name, seeds[0]);
-        dir.write(record::COMPARISON_FIGURE, &record::comparison_figure(&runs, &title)).context("writing the comparison figure")?;
+        write_comparison(dir, &first_runs, &format!("{} seed {}", scenario.name, seeds[0]))?;
     }
 
     if args.json {
@@ -226,6 +222,12 @@ fn write_files(dir: &mut OutDir, prefix: &str, out: &RunOutput, title: &str) -> 
     }
     write("metrics.json", &serde_json::to_string_pretty(&out.metrics)?)?;
     Ok(())
+}
+
+/// `--compare`'s figure of the variants (each one's first seed), next to their directories.
+fn write_comparison(dir: &mut OutDir, first_runs: &[(String, Vec<Sample>)], title: &str) -> anyhow::Result<()> {
+    let runs: Vec<(&str, &[Sample])> = first_runs.iter().map(|(label, samples)| (label.as_str(), samples.as_slice())).collect();
+    dir.write(record::COMPARISON_FIGURE, &record::comparison_figure(&runs, title)).map(|_| ()).context("writing the comparison figure")
 }
 
 /// Mean of each figure over the runs (wall_s summed; counts summed).
