@@ -434,6 +434,12 @@ impl<'a> Node<'a> {
     }
 }
 
+/// Where the dotted `key` is set in the TOML `text` (or the nearest table above it that is),
+/// for a problem found after loading (a file the value names cannot be read, say).
+pub fn locate_key(text: &str, key: &str) -> Option<TextPos> {
+    locate(text, &ImDocument::parse(text).ok()?, key)
+}
+
 /// Where `key` is set in the file, or the nearest table above it that is.
 fn locate(text: &str, doc: &ImDocument<&str>, key: &str) -> Option<TextPos> {
     let mut node = Node::Item(doc.as_item());
@@ -552,6 +558,14 @@ mod tests {
     fn a_cross_field_check_on_a_key_not_in_the_file_points_at_its_table() {
         let e = errors_of("# header\n[ctl]\nlo = 20\n");
         assert_eq!(places(&e), [("ctl.hi", 2, 1)], "{e}");
+    }
+
+    #[test]
+    fn a_key_is_located_after_loading_too() {
+        let text = "# x\n[ctl]\nhi = [1, 2]\n";
+        assert_eq!(locate_key(text, "ctl.hi[1]"), Some(TextPos { line: 3, column: 10 }));
+        assert_eq!(locate_key(text, "ctl.lo"), Some(TextPos { line: 2, column: 1 }), "not set: its table");
+        assert_eq!(locate_key(text, "other.x"), None);
     }
 
     #[test]

@@ -62,6 +62,7 @@ fn broken_configurations_name_the_key_and_the_reason() {
         ("[security]\nrequire_signed = true\n".into(), "security.require_signed", "signing_key_file"),
         (format!("[security]\nsigning_key_file = {:?}\n", dir.join("missing.key")), "security.signing_key_file", "missing.key"),
         (format!("[security]\nsigning_key_file = {bad_key:?}\n"), "security.signing_key_file", "64 hex"),
+        (format!("# a key that is not one\n[security]\nsigning_key_file = {bad_key:?}\n"), "security.signing_key_file", "line 3, column 20"),
         ("[envelope]\nmax_accel_mps2 = -3\n".into(), "envelope.max_accel_mps2", "must be"),
         ("[estimator]\nframe = \"sideways\"\n".into(), "estimator.frame", "unknown variant"),
         ("[camera.mount]\npitch_up_deg = 120\n".into(), "camera.mount.pitch_up_deg", "must be in"),

@@ -34,7 +34,8 @@ pub fn main(args: Args) -> anyhow::Result<bool> {
         eprintln!("{}", crate::tuning::warning(&what, &key));
     }
     if let Err(e) = cfg.security.load_key() {
-        let e = ConfigError::new("security.signing_key_file", e.to_string());
+        let key = "security.signing_key_file";
+        let e = ConfigError { at: crate::config::locate_key(&text, key), ..ConfigError::new(key, e.to_string()) };
         return Ok(refuse(&what, &e.into()));
     }
     if let Some(p) = cfg.tlog.path.as_ref().filter(|p| p.exists()) {
