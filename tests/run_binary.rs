@@ -62,6 +62,7 @@ fn broken_configurations_name_the_key_and_the_reason() {
         ("[security]\nrequire_signed = true\n".into(), "security.require_signed", "signing_key_file"),
         (format!("[security]\nsigning_key_file = {:?}\n", dir.join("missing.key")), "security.signing_key_file", "missing.key"),
         (format!("[security]\nsigning_key_file = {bad_key:?}\n"), "security.signing_key_file", "64 hex"),
+        (format!("# a key that is not one\n[security]\nsigning_key_file = {bad_key:?}\n"), "security.signing_key_file", "line 3, column 20"),
         ("[envelope]\nmax_accel_mps2 = -3\n".into(), "envelope.max_accel_mps2", "must be"),
         ("[estimator]\nframe = \"sideways\"\n".into(), "estimator.frame", "unknown variant"),
         ("[camera.mount]\npitch_up_deg = 120\n".into(), "camera.mount.pitch_up_deg", "must be in"),
@@ -168,11 +169,43 @@ fn config_errors_are_named_as_the_user_wrote_them_and_check_config_gives_a_verdi
 }
 
 #[test]
+fn every_problem_of_a_file_is_listed_with_its_line_by_check_config_and_run() {
+    // GIVEN three different problems: a range error, a mistyped key, a wrong type.
+    let file = scratch().join("three.toml");
+    std::fs::write(&file, "[runtime]\ncontrol_rate_hz = 0\n\n[link]\nurll = \"udpin:0.0.0.0:14540\"\n[detection]\nmax_age_s = \"old\"\n").unwrap();
+    let f = file.to_str().unwrap();
+    let expected = [
+        format!("{f}: line 2, column 19: `runtime.control_rate_hz`: must be in [2, 200], got 0"),
+        format!("{f}: line 5, column 1: `link.urll`: unknown field `urll`"),
+        format!("{f}: line 7, column 13: `detection.max_age_s`: invalid type"),
+    ];
+    // WHEN check-config reads it THEN all three, in file order, then the verdict.
+    let out = check_config(&file);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(out.stdout.is_empty());
+    let err = String::from_utf8_lossy(&out.stderr);
+    let lines: Vec<&str> = err.lines().collect();
+    assert_eq!(lines.len(), 4, "{err}");
+    for (line, want) in lines.iter().zip(&expected) {
+        assert!(line.starts_with(want.as_str()), "{line:?} is not {want:?}");
+    }
+    assert_eq!(lines[3], format!("check-config: {f} is not valid: 3 problems"));
+    // AND run stops before opening anything, listing the same three.
+    let out = Command::new(BIN).args(["run", "--config", f]).output().unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains(&format!("3 problems in {f}")), "{err}");
+    for want in &expected {
+        assert!(err.contains(want.as_str()), "{want:?} not in {err}");
+    }
+}
+
+#[test]
 fn run_without_an_autopilot_says_it_waits_in_plain_text() {
     // Nobody listens on this port: boxtrack waits, and says so; stderr is a pipe, so no colour.
     let _ = std::fs::remove_file(scratch().join("waiting.tlog"));
     let port = std::net::UdpSocket::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
-    let child = Command::new(BIN)
+    let mut child = Command::new(BIN)
         .args(["run", "--config", "configs/sitl.toml", "--link", &format!("udpout:127.0.0.1:{port}")])
         .args(["--detections", "udp:127.0.0.1:0", "--tlog", scratch().join("waiting.tlog").to_str().unwrap()])
         .env("BOXTRACK_LOG", "info")
@@ -180,13 +213,32 @@ fn run_without_an_autopilot_says_it_waits_in_plain_text() {
         .stderr(std::process::Stdio::piped())
         .spawn()
         .unwrap();
-    std::thread::sleep(Duration::from_millis(2600));
+    // Every stderr line, as it comes, to this thread: stop the child once it has said it
+    // waits (no sleep standing in for that).
+    let (tx, lines) = std::sync::mpsc::channel::<String>();
+    let stderr = child.stderr.take().unwrap();
+    let reader = std::thread::spawn(move || {
+        use std::io::BufRead;
+        for line in std::io::BufReader::new(stderr).lines().map_while(Result::ok) {
+            let _ = tx.send(line);
+        }
+    });
+    let waiting = format!("waiting for a HEARTBEAT on udpout:127.0.0.1:{port}");
+    let mut err = String::new();
+    let deadline = std::time::Instant::now() + Duration::from_secs(15);
+    while !err.contains(&waiting) {
+        let left = deadline.saturating_duration_since(std::time::Instant::now());
+        match lines.recv_timeout(left) {
+            Ok(line) => err.push_str(&(line + "\n")),
+            Err(e) => panic!("no {waiting:?} within 15 s ({e}): {err}"),
+        }
+    }
     // SAFETY: sending a signal to our own child.
     assert_eq!(unsafe { libc_kill(child.id() as i32, 2) }, 0);
-    let out = child.wait_with_output().unwrap();
-    assert!(out.status.success(), "{out:?}");
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert!(err.contains(&format!("waiting for a HEARTBEAT on udpout:127.0.0.1:{port}")), "{err}");
+    let status = child.wait().unwrap();
+    reader.join().unwrap();
+    err.extend(lines.try_iter().map(|l| l + "\n"));
+    assert!(status.success(), "{status:?}: {err}");
     assert!(!err.contains('\u{1b}'), "ANSI escapes in redirected stderr: {err}");
     // A normal stop is information, and the summary has no Rust Option noise.
     assert!(err.lines().filter(|l| l.contains("boxtrack: stopped")).all(|l| l.contains("INFO")), "{err}");

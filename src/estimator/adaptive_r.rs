@@ -30,7 +30,7 @@
 use nalgebra::{Matrix3, Vector3};
 use serde::{Deserialize, Serialize};
 
-use crate::config::{ConfigError, Validate};
+use crate::config::{ConfigError, ConfigErrors, Validate};
 
 /// `[estimator.adaptive_r]`.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -58,12 +58,12 @@ impl Default for AdaptiveRConfig {
 }
 
 impl Validate for AdaptiveRConfig {
-    fn validate(&self, key: &str) -> Result<(), ConfigError> {
-        ConfigError::in_range(key, "prior_samples", self.prior_samples, 1.0, 1e6)?;
-        ConfigError::in_range(key, "memory_samples", self.memory_samples, 2.0, 1e7)?;
-        ConfigError::positive(key, "max_gap_s", self.max_gap_s)?;
-        ConfigError::non_negative(key, "floor_px", self.floor_px)?;
-        ConfigError::in_range(key, "clip_sigma", self.clip_sigma, 1.5, 100.0)
+    fn check(&self, key: &str, errors: &mut ConfigErrors) {
+        errors.check(ConfigError::in_range(key, "prior_samples", self.prior_samples, 1.0, 1e6));
+        errors.check(ConfigError::in_range(key, "memory_samples", self.memory_samples, 2.0, 1e7));
+        errors.check(ConfigError::positive(key, "max_gap_s", self.max_gap_s));
+        errors.check(ConfigError::non_negative(key, "floor_px", self.floor_px));
+        errors.check(ConfigError::in_range(key, "clip_sigma", self.clip_sigma, 1.5, 100.0));
     }
 }
 

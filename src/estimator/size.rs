@@ -30,7 +30,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::config::{ConfigError, Validate};
+use crate::config::{ConfigError, ConfigErrors, Validate};
 
 /// `[estimator.size]`.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -63,14 +63,14 @@ impl Default for SizeConfig {
 }
 
 impl Validate for SizeConfig {
-    fn validate(&self, key: &str) -> Result<(), ConfigError> {
-        ConfigError::non_negative(key, "terrain_std_m", self.terrain_std_m)?;
-        ConfigError::positive(key, "min_height_m", self.min_height_m)?;
-        ConfigError::non_negative(key, "sample_interval_s", self.sample_interval_s)?;
-        ConfigError::in_range(key, "max_step_rel", self.max_step_rel, 1e-6, 1.0)?;
-        ConfigError::in_range(key, "prior_std_rel", self.prior_std_rel, 1e-6, 10.0)?;
-        ConfigError::in_range(key, "max_scale", self.max_scale, 1.0, 100.0)?;
-        ConfigError::in_range(key, "min_std_rel", self.min_std_rel, 0.0, self.prior_std_rel)
+    fn check(&self, key: &str, errors: &mut ConfigErrors) {
+        errors.check(ConfigError::non_negative(key, "terrain_std_m", self.terrain_std_m));
+        errors.check(ConfigError::positive(key, "min_height_m", self.min_height_m));
+        errors.check(ConfigError::non_negative(key, "sample_interval_s", self.sample_interval_s));
+        errors.check(ConfigError::in_range(key, "max_step_rel", self.max_step_rel, 1e-6, 1.0));
+        errors.check(ConfigError::in_range(key, "prior_std_rel", self.prior_std_rel, 1e-6, 10.0));
+        errors.check(ConfigError::in_range(key, "max_scale", self.max_scale, 1.0, 100.0));
+        errors.check(ConfigError::in_range(key, "min_std_rel", self.min_std_rel, 0.0, self.prior_std_rel));
     }
 }
 
