@@ -16,7 +16,8 @@ import pytest
 from e2e import COMMANDABLE, FLAVOURS, boxtrack_bin, demo, setpoints_from_boxtrack, tlog_metrics
 
 DURATION_S = 60.0
-HOLD_AFTER_LOSS_S = 10.0  # fly.py lands this long (about) after the detector stops
+HOLD_AFTER_LOSS_S = 14.0  # fly.py lands this long (about) after the detector stops
+COAST_S = 4.5  # configs/sitl.toml: the runtime default
 
 
 class FlightResult:
@@ -85,14 +86,14 @@ def test_detection_loss_coasts_then_holds(long_flight):
     coasting = [x for x in t.statustext_times("coasting") if x > last_box]
     holding = [x for x in t.statustext_times("target lost, holding") if x > last_box]
     assert coasting and holding, t.statustexts[-8:]
-    # track_timeout_s = 0.2, coast_s = 1.0 (configs/sitl.toml defaults), one tick of slack.
+    # track_timeout_s = 0.2, coast_s = 4.5 (configs/sitl.toml defaults), one tick of slack.
     assert 0.2 <= coasting[0] - last_box <= 0.4, coasting[0] - last_box
-    assert 1.0 <= holding[0] - last_box <= 1.2, holding[0] - last_box
+    assert COAST_S <= holding[0] - last_box <= COAST_S + 0.2, holding[0] - last_box
     # The hold streams on, slewing to zero velocity and staying there, until the landing
     # (fly.py's mode change latches boxtrack off).
     end = min(t.statustext_times("pilot override") or [math.inf])
     hold = [(ts, sp) for ts, sp in t.velocity_setpoints if holding[0] <= ts < end]
-    assert len(hold) >= 0.9 * 50 * (HOLD_AFTER_LOSS_S - 3.0), len(hold)
+    assert len(hold) >= 0.9 * 50 * (HOLD_AFTER_LOSS_S - COAST_S - 2.0), len(hold)
     speeds = [math.sqrt(sp[0] ** 2 + sp[1] ** 2 + sp[2] ** 2) for _, sp in hold]
     assert all(b <= a + 1e-6 for a, b in zip(speeds, speeds[1:])), "the hold must slew down, not up"
     settled = [(ts, sp) for ts, sp in hold if ts > holding[0] + 2.0]

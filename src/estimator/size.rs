@@ -58,7 +58,7 @@ pub struct SizeConfig {
 
 impl Default for SizeConfig {
     fn default() -> Self {
-        Self { enabled: true, terrain_std_m: 0.1, min_height_m: 0.5, sample_interval_s: 0.5, max_step_rel: 0.05, prior_std_rel: 0.3, max_scale: 2.0, min_std_rel: 0.03 }
+        Self { enabled: true, terrain_std_m: 0.1, min_height_m: 0.5, sample_interval_s: 0.5, max_step_rel: 0.05, prior_std_rel: 0.3, max_scale: 2.0, min_std_rel: 0.02 }
     }
 }
 

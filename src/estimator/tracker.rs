@@ -17,7 +17,7 @@ use super::config::{AreaMeasurement, AreaNoise, EstimatorConfig, ProcessNoise, Q
 use super::idx::{POS, VEL, X1, X2, X3};
 use super::target::{
     context, derolled_extents, image_roll_rad, initial_features, position_jacobian, BoxMeasurement, CameraMotion,
-    FullMeasurement, MeasurementContext, ShapeGeometry, TargetProcess, BOX_IDX, RC_IDX, Z_ROWS,
+    features_of_point, FullMeasurement, MeasurementContext, ShapeGeometry, TargetProcess, BOX_IDX, RC_IDX, Z_ROWS,
 };
 use super::ukf::{Belief, MeasurementPrediction, Prediction, Ukf, UkfError};
 use super::{Estimate, StateCovariance, StateVector, N_SIGMA, N_X};
@@ -320,6 +320,13 @@ impl TargetEstimator {
         }
         if e.range_m > g.max_range_m {
             return Some(("range", e.range_m));
+        }
+        // Image features of a target in view: |X/Z|, |Y/Z| ≤ 100 (within 89.4° of the axis,
+        // beyond any lens), 1/Z ≤ 100 (1 cm). A filter whose features ran away while its NED
+        // part looks sane must not fly: the controller steers on the features.
+        let (x1, x2, x3) = (e.x[X1], e.x[X2], e.x[X3]);
+        if !(x1.abs() <= MAX_FEATURE && x2.abs() <= MAX_FEATURE && x3 <= MAX_FEATURE) {
+            return Some(("features", x1.abs().max(x2.abs()).max(x3)));
         }
         let speed = e.v_q_ned_mps.norm();
         if speed > g.max_speed_mps {
@@ -677,7 +684,7 @@ impl TargetEstimator {
                 let c = if self.cfg.coast_fuse_rc {
                     self.ukf.correct(&pred.belief, &mp.rows(RC_IDX), &r_c, &R_rc)?.belief
                 } else {
-                    pred.belief
+                    self.reanchored(&pred.belief, pose, &q.q_diag, dt).ok_or(UkfError::NonFinite)?
                 };
                 let nu_box = m.map(|m| m.z - Vector3::new(mp.z[0], mp.z[1], mp.z[2]));
                 let fusion = match nis {
@@ -734,6 +741,38 @@ impl TargetEstimator {
             q_at_floor: q.at_floor,
             q_at_ceiling: q.at_ceiling,
         })
+    }
+
+    /// The prediction with its features recomputed from its NED part, `f = features(R_en
+    /// (r_q − r_c))`, and their covariance carried through the Jacobian (`J P_pp Jᵀ` plus
+    /// this step's independent feature noise), for a step that fused no box. Without a box
+    /// the features are only the target's position seen from the camera, but predicted on
+    /// their own (RK4 of a ratio through a growing spread) they run away from it: measured
+    /// on `paper` with 4-s blackouts, x3 reached −10⁸⁵ within 1.2 s of coasting while the NED
+    /// prediction stayed within a metre, and the track was lost. `None` if the target is
+    /// not in front of the camera plane.
+    fn reanchored(&self, b: &Belief<N_X>, pose: &Pose, q_ref: &StateVector, dt: f64) -> Option<Belief<N_X>> {
+        let x = &b.x;
+        let R_en = *pose.kin.R_ne.inverse().matrix();
+        let p_e = R_en * (Vector3::new(x[POS], x[POS + 1], x[POS + 2]) - pose.kin.r_c_ned_m);
+        if !(p_e.z * self.cfg.x3_min_per_m < 1.0 && p_e.z > 1e-3) {
+            return None;
+        }
+        let f = features_of_point(&p_e);
+        let J = Matrix3::new(f.z, 0.0, -f.x * f.z, 0.0, f.z, -f.y * f.z, 0.0, 0.0, -f.z * f.z) * R_en;
+        let mut T = StateCovariance::identity();
+        T.fixed_view_mut::<3, 3>(X1, X1).fill(0.0);
+        T.fixed_view_mut::<3, 3>(X1, POS).copy_from(&J);
+        let mut P = T * b.P * T.transpose();
+        let per_ref = dt / self.cfg.q_reference_dt_s;
+        for i in 0..3 {
+            P[(X1 + i, X1 + i)] += self.cfg.feature_noise_rel * q_ref[X1 + i] * per_ref;
+        }
+        let P = 0.5 * (P + P.transpose());
+        let mut x_new = *x;
+        x_new.fixed_rows_mut::<3>(X1).copy_from(&f);
+        let out = Belief { x: x_new, P };
+        out.is_finite().then_some(out)
     }
 
     fn commit(&mut self, adv: Advance, dt_s: f64) -> StepReport {
@@ -905,6 +944,9 @@ impl TargetEstimator {
 }
 
 /// The larger standard deviation of the horizontal (north, east) velocity (m/s).
+/// Bound on the image features the divergence guard accepts (see `out_of_bounds`).
+const MAX_FEATURE: f64 = 100.0;
+
 /// The factor `λ ≥ 1` by which a box's R must grow for its NIS to come down to `gate`
 /// (Chang 2014, "Robust Kalman filtering based on Mahalanobis distance as outlier judging
 /// criterion"): `νᵀ (Pzz + λR)⁻¹ ν = gate`, by the fixed point `λ ← λ · NIS(λ)/gate`
@@ -997,5 +1039,29 @@ mod tests {
             assert!(matches!(rep.fusion, Fusion::Reset { reason: ResetReason::Numerical { .. } }), "{rep:?}");
             assert!(est.estimate().is_none());
         }
+    }
+
+    /// Four seconds without a box, the vehicle yawing: the features stay the target's position
+    /// seen from the camera (re-anchored every box-less step), the track is not dropped, and
+    /// the prediction's position error stays that of its velocity error.
+    #[test]
+    fn a_four_second_coast_keeps_the_features_on_the_predicted_position() {
+        let (mut est, s) = warmed(300);
+        let last = s[299].clone();
+        for k in 1..=200 {
+            let mut v = last.vehicle;
+            v.q_nb = nalgebra::UnitQuaternion::from_euler_angles(0.0, 0.0, 0.001 * k as f64) * v.q_nb;
+            let t = last.t_s + 0.02 * k as f64;
+            let r = est.step(t, &v, None).unwrap();
+            assert!(!matches!(r.fusion, Fusion::Reset { .. }), "dropped at step {k}: {:?}", r.fusion);
+            let e = est.estimate().unwrap();
+            let kin = camera_kinematics(est.config().frame, &v, &CameraMount::default());
+            let p_e = kin.R_ne.inverse() * (e.r_q_ned_m - kin.r_c_ned_m);
+            let f = features_of_point(&p_e);
+            for i in 0..3 {
+                assert!((e.x[X1 + i] - f[i]).abs() <= 1e-9 * f[i].abs().max(1.0), "step {k}: {} vs {}", e.x[X1 + i], f[i]);
+            }
+        }
+        assert!(finite(&est));
     }
 }

@@ -162,7 +162,9 @@ pub struct RuntimeConfig {
     pub control_rate_hz: f64,
     /// Without a box for longer than this (s) the target is "coasting". Default 0.2.
     pub track_timeout_s: f64,
-    /// Longest coast on the prediction (s, since the last box); then "lost". Default 1.
+    /// Longest coast on the prediction (s, since the last box); then "lost". Default 4.5:
+    /// blackouts up to 4 s are flown through on the prediction (docs/envelope.md), with the
+    /// keep-out and the envelope limiting what the prediction can ask for.
     pub coast_s: f64,
     /// Time lost (s) before `lost_action`. Default 5.
     pub lost_s: f64,
@@ -208,7 +210,7 @@ impl Default for RuntimeConfig {
         Self {
             control_rate_hz: 50.0,
             track_timeout_s: 0.2,
-            coast_s: 1.0,
+            coast_s: 4.5,
             lost_s: 5.0,
             lost_action: LostAction::Hold,
             link_timeout_s: 3.0,
@@ -364,7 +366,7 @@ mod tests {
         let c = RunConfig::from_toml("", "t").unwrap();
         assert_eq!(c, RunConfig::default());
         assert_eq!(c.runtime.control_rate_hz, 50.0);
-        assert_eq!(c.runtime.coast_s, 1.0);
+        assert_eq!(c.runtime.coast_s, 4.5);
         assert_eq!(c.runtime.mode, CommandMode::Velocity);
     }
 

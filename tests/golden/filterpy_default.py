@@ -56,6 +56,9 @@ the Rust:
     1/memory), X ~ N(0,1) (math.erf); sigma = max(sqrt(var), floor); u, v variances
     rdiag * sigma^2 / edge_noise_px^2, the area's from sigma. A box's R uses the estimate
     from the boxes before it.
+  - a step that fuses no box (and coast_fuse_rc off): the features re-anchored to the
+    predicted NED position, f = features(R1^T (r_q - rc)), P through T = [[0, J, 0], [0, I,
+    0], [0, 0, I]] plus the step's independent feature noise
   - the NIS gate on the three box rows; a box with gate < NIS <= inflate_max is fused with
     its R scaled by lambda, NIS(lambda) = gate by lambda <- lambda NIS(lambda)/gate from
     NIS/gate (at most 6 times, stopping within 1 %) (Chang 2014); a rejected or missing box
@@ -292,6 +295,21 @@ class Replay:
                 R = R + np.outer(J, J) * heading_std ** 2
         return R
 
+    def reanchor(self, R1, rc, q, dt):
+        """No box fused: the features become the NED position seen from the camera, their
+        covariance through the Jacobian, plus this step's independent feature noise."""
+        ukf, c = self.ukf, self.c
+        p = R1.T @ (ukf.x[3:6] - rc)
+        f = np.array([p[0] / p[2], p[1] / p[2], 1.0 / p[2]])
+        dfdp = np.array([[1.0 / p[2], 0.0, -p[0] / p[2] ** 2], [0.0, 1.0 / p[2], -p[1] / p[2] ** 2], [0.0, 0.0, -1.0 / p[2] ** 2]])
+        T = np.eye(9)
+        T[0:3, 0:3] = 0.0
+        T[0:3, 3:6] = dfdp @ R1.T
+        P = T @ ukf.P @ T.T
+        P[0:3, 0:3] += np.diag(q[0:3] * (c["feature_noise_rel"] * dt / c["ref_dt"]))
+        ukf.x = np.concatenate([f, ukf.x[3:9]])
+        ukf.P = 0.5 * (P + P.T)
+
     def reinit_check(self, rec, z_box, R1, rc, area):
         """How far the Rust's re-initialised belief is from what the definition fixes."""
         x_new, P_new = rec[0:9], rec[9:90].reshape(9, 9)
@@ -354,6 +372,8 @@ class Replay:
             self.rejected_in_row = 0
         elif c["coast_fuse_rc"] == 1.0:
             ukf.update(rc, R=self.r_rc, hx=model.rc, R1=R1)
+        else:
+            self.reanchor(R1, rc, q, dt)
         if fusion == 2:
             self.rejected_in_row += 1
         k = int(c["reinit_after_rejected"])
