@@ -24,7 +24,13 @@ Definitions (those of ``src/sim/metrics.rs``, on the fake detector's frames at o
   seen); ``detected_pct``: frames with a box.
 * ``dist_err_rms``: RMS of the true horizontal camera-target distance minus ``d_des_m``.
 
-Prints one JSON object. Also importable: ``read_tlog``, ``score``.
+Detection → setpoint latency (``DetectionLatency``, ``Tlog.latencies``) is defined as
+``boxtrack report`` defines it (src/report/mod.rs): for each frame with a selected box
+followed by a setpoint before the next frame, the setpoint's record time minus the frame's
+capture time, and minus the frame's record time (≈ the in-process latency).
+
+Prints one JSON object. Also importable: ``read_tlog``, ``score``, ``TlogTail`` (the whole
+records appended to a growing tlog, for a live reader such as soak.py).
 """
 
 from __future__ import annotations
@@ -44,6 +50,7 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402
 
 OUR_COMPONENT = 191
+SETPOINT_TYPES = ("SET_POSITION_TARGET_LOCAL_NED", "SET_ATTITUDE_TARGET")
 AUTOPILOT_COMPONENT = 1
 # Beyond this, the runtime's coast (1 s by default) is over and its estimate is reset.
 MAX_ESTIMATE_AGE_S = 1.0
@@ -80,6 +87,8 @@ class Tlog:
     heartbeats_in: List[Tuple[float, int]] = field(default_factory=list)  # (t, custom_mode)
     local_position: List[float] = field(default_factory=list)
     attitude: List[float] = field(default_factory=list)
+    # (setpoint record t, capture → setpoint s, frame recorded → setpoint s): DetectionLatency
+    latencies: List[Tuple[float, float, float]] = field(default_factory=list)
     bad_data: int = 0
     total: int = 0
 
@@ -104,9 +113,31 @@ class Tlog:
         return self.velocity_setpoints or self.attitude_setpoints
 
 
+class DetectionLatency:
+    """Pairs each of boxtrack's DET_TIME records with a selected box to the next setpoint it
+    sent, if that comes before the next frame; feed it every message in tlog order."""
+
+    def __init__(self):
+        self.pending: Optional[Tuple[float, float]] = None  # (capture t, record t)
+        self.samples: List[Tuple[float, float, float]] = []
+
+    def feed(self, t: float, m) -> None:
+        if m.get_srcComponent() != OUR_COMPONENT:
+            return
+        kind = m.get_type()
+        if kind == "DEBUG_VECT" and _name(m) == "DET_TIME":
+            self.pending = (m.time_usec * 1e-6, t) if m.z >= 0 else None
+        elif kind in SETPOINT_TYPES and self.pending is not None:
+            t_capture, t_record = self.pending
+            self.pending = None
+            self.samples.append((t, t - t_capture, t - t_record))
+
+
 def read_tlog(path) -> Tlog:
     log = mavutil.mavlink_connection(str(path), dialect="ardupilotmega")
     out = Tlog(path=str(path))
+    latency = DetectionLatency()
+    out.latencies = latency.samples
     while True:
         m = log.recv_msg()
         if m is None:
@@ -117,6 +148,7 @@ def read_tlog(path) -> Tlog:
             continue
         out.total += 1
         t = m._timestamp
+        latency.feed(t, m)
         comp = m.get_srcComponent()
         ours = comp == OUR_COMPONENT
         if kind == "DEBUG_VECT" and ours:
@@ -150,6 +182,72 @@ def read_tlog(path) -> Tlog:
             out.attitude.append(t)
     out.estimates.sort(key=lambda e: e[0])
     return out
+
+
+MSG_DEBUG_VECT, MSG_STATUSTEXT = 250, 253
+MSG_SETPOINTS = (84, 82)  # SET_POSITION_TARGET_LOCAL_NED, SET_ATTITUDE_TARGET
+
+
+class TlogTail:
+    """Reads the whole records appended to a tlog since the last `read()` (the file may be
+    growing: a partial record at its end waits for the next call). Only frames from
+    `component` with an id in `msg_ids` are decoded (cheap on a long flight); every record's
+    framing is checked, so `broken` says whether the file read whole to its end so far."""
+
+    def __init__(self, path, msg_ids=(MSG_DEBUG_VECT, MSG_STATUSTEXT) + MSG_SETPOINTS,
+                 component: int = OUR_COMPONENT):
+        self.path = Path(path)
+        self.offset = 0
+        self.records = 0
+        self.broken: Optional[str] = None  # where the framing failed, if it did
+        self.msg_ids, self.component = set(msg_ids), component
+        self.mav = mavutil.mavlink.MAVLink(None)
+
+    def read(self) -> List[Tuple[float, object]]:
+        """[(record time, message)] of the new wanted frames that decode (CRC-valid)."""
+        try:
+            with open(self.path, "rb") as f:
+                f.seek(self.offset)
+                data = f.read()
+        except OSError:
+            return []
+        out, pos = [], 0
+        while self.broken is None:
+            n = self._record_len(data, pos)
+            if n is None or pos + n > len(data):
+                break
+            self._decode(data[pos:pos + n], out)
+            pos += n
+            self.records += 1
+        self.offset += pos
+        return out
+
+    def _record_len(self, data: bytes, pos: int) -> Optional[int]:
+        if pos + 10 > len(data):
+            return None
+        magic, length = data[pos + 8], data[pos + 9]
+        if magic == 0xFD:
+            signed = pos + 11 <= len(data) and data[pos + 10] & 1
+            return 8 + 12 + length + (13 if signed else 0)
+        if magic == 0xFE:
+            return 8 + 8 + length
+        self.broken = f"no frame at byte {self.offset + pos}"
+        return None
+
+    def _decode(self, rec: bytes, out: list) -> None:
+        frame = rec[8:]
+        v2 = frame[0] == 0xFD
+        comp = frame[6] if v2 else frame[4]
+        msg_id = int.from_bytes(frame[7:10], "little") if v2 else frame[5]
+        if comp != self.component or msg_id not in self.msg_ids:
+            return
+        try:
+            m = self.mav.decode(bytearray(frame))
+        except Exception:  # pymavlink raises its own MAVError, and others on bad lengths
+            return
+        t = int.from_bytes(rec[:8], "big") * 1e-6
+        m._timestamp = t
+        out.append((t, m))
 
 
 def read_target_truth(path) -> Tuple[List[dict], dict]:
