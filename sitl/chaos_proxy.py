@@ -74,6 +74,8 @@ class Profile:
 
 
 CALM = Profile()
+# What the SITL chaos flights and the soak fly through, each way: the brief's worst case.
+CHAOS = Impairment(loss=0.30, duplicate=0.05, reorder=0.05, reorder_hold_ms=50.0, jitter_ms=200.0)
 
 
 @dataclass(frozen=True)

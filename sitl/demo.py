@@ -122,6 +122,22 @@ class Proc:
         raise RuntimeError(f"{self.name}: no line matching {pattern!r} on std{stream} within {timeout:.0f} s "
                            f"(exit code {self.p.poll()}); stderr tail:\n" + "\n".join(self.lines["err"][-15:]))
 
+    def count(self, pattern: str, stream: str = "err") -> int:
+        rx = re.compile(pattern)
+        with self.cond:
+            return sum(1 for line in self.lines[stream] if rx.search(line))
+
+    def wait_count(self, pattern: str, n: int, timeout: float, stream: str = "err") -> None:
+        """Until `n` lines of `stream` match `pattern` (the n-th occurrence of an event)."""
+        deadline = time.monotonic() + timeout
+        with self.cond:
+            while self.count(pattern, stream) < n:
+                remaining = deadline - time.monotonic()
+                if remaining <= 0 or not self.alive():
+                    raise RuntimeError(f"{self.name}: fewer than {n} lines matching {pattern!r} within "
+                                       f"{timeout:.0f} s (exit code {self.p.poll()})")
+                self.cond.wait(min(remaining, 0.5))
+
     def wait_exit(self, timeout: float) -> int:
         try:
             return self.p.wait(timeout)
@@ -310,10 +326,23 @@ class Flight:
             [(AP_LOITER, lambda op: op.set_mode_ap(AP_LOITER)), (AP_GUIDED, lambda op: op.set_mode_ap(AP_GUIDED))]
         op = self.operator()
         for mode, request in steps:
-            result = request(op)
-            if result != 0:  # MAV_RESULT_ACCEPTED
-                raise RuntimeError(f"the operator's mode request {mode} was refused (MAV_RESULT {result})")
+            self._request_until_accepted(op, mode, request)
             op.heartbeat(lambda m: m.custom_mode == mode, timeout)
+
+    RESELECT_TRIES = 5
+
+    def _request_until_accepted(self, op: Companion, mode: int, request) -> None:
+        """A refusal for now (PX4: no setpoint stream yet; boxtrack's proof of life starts at
+        the first HOLD heartbeat it hears and may still be in flight) is tried again at the
+        next heartbeat, as an operator would; any other refusal is an error."""
+        for _ in range(self.RESELECT_TRIES):
+            result = request(op)
+            if result == 0:  # MAV_RESULT_ACCEPTED
+                return
+            if result != 1:  # MAV_RESULT_TEMPORARILY_REJECTED
+                break
+            op.heartbeat(timeout=5.0)
+        raise RuntimeError(f"the operator's mode request {mode} was refused (MAV_RESULT {result})")
 
     def start_fly(self, watch_s: float, timeout: float = 60.0) -> None:
         """fly.py: arm, take off to the scenario's start height; returns once airborne."""
@@ -345,6 +374,19 @@ class Flight:
         line = self.detector.wait_line(r"^STARTED ", start_timeout, stream="out")
         return float(line.split()[1])
 
+    def start_airborne(self, detector_s: float, proxy_seed: Optional[int] = None) -> None:
+        """Mock in the air, boxtrack engaged, the fake detector playing for `detector_s`; with
+        `proxy_seed`, boxtrack's link through a (calm) chaos proxy. Stops all on a failure."""
+        try:
+            self.start_mock(airborne=True)
+            if proxy_seed is not None:
+                self.start_proxy(seed=proxy_seed)
+            self.start_boxtrack()
+            self.start_detector(detector_s)
+        except BaseException:
+            self.stop()
+            raise
+
     def stop(self) -> None:
         for p in (self.detector, self.boxtrack, self.fly):
             if p is not None:
@@ -368,6 +410,12 @@ class Flight:
         rows, meta = tlog_metrics.read_target_truth(self.target_truth)
         return tlog_metrics.score(tlog_metrics.read_tlog(self.tlog), rows, meta,
                                   tlog_metrics.VehicleTruth(self.mock.truth))
+
+    def effective_config(self) -> dict:
+        """The configuration boxtrack flies: `boxtrack check-config` of run.toml."""
+        out = subprocess.run([str(self.bin), "check-config", str(self.out / "run.toml")],
+                             capture_output=True, text=True, check=True).stdout
+        return tomllib.loads(out)
 
     def fly_summary(self) -> dict:
         line = self.fly.find(r"^\{", stream="out") if self.fly else None

@@ -184,6 +184,20 @@ def read_tlog(path) -> Tlog:
     return out
 
 
+def outside_envelope(setpoints, envelope: dict, tol: float = 1e-4) -> List[tuple]:
+    """The velocity setpoints (t, (vn, ve, vd, yaw_rate)) that break `envelope`'s (the
+    `[envelope]` table) speed, climb, descent or yaw-rate limit, or are not finite (`tol`:
+    the wire's f32)."""
+    def bad(sp):
+        vn, ve, vd, yr = sp
+        return (not all(math.isfinite(x) for x in sp)
+                or math.hypot(vn, ve) > envelope["max_horizontal_speed_mps"] + tol
+                or -vd > envelope["max_climb_speed_mps"] + tol
+                or vd > envelope["max_descent_speed_mps"] + tol
+                or abs(yr) > envelope["max_yaw_rate_radps"] + tol)
+    return [(t, sp) for t, sp in setpoints if bad(sp)]
+
+
 MSG_DEBUG_VECT, MSG_STATUSTEXT = 250, 253
 MSG_SETPOINTS = (84, 82)  # SET_POSITION_TARGET_LOCAL_NED, SET_ATTITUDE_TARGET
 

@@ -7,12 +7,9 @@ nothing waits a fixed time in the hope that something has happened.
 
 from __future__ import annotations
 
-import math
 import os
-import subprocess
 import sys
 import time
-import tomllib
 from pathlib import Path
 from typing import Callable, List, Optional
 
@@ -99,26 +96,6 @@ def first_applied_setpoint(commands: List[dict]) -> Optional[dict]:
     return next((r for r in setpoints_from_boxtrack(commands) if r["result"] == "applied"), None)
 
 
-def effective_config(flight: demo.Flight) -> dict:
-    """The configuration boxtrack flies: `boxtrack check-config` of the flight's run.toml."""
-    out = subprocess.run([str(flight.bin), "check-config", str(flight.out / "run.toml")],
-                         capture_output=True, text=True, check=True).stdout
-    return tomllib.loads(out)
-
-
-def outside_envelope(setpoints, envelope: dict, tol: float = 1e-4) -> List[tuple]:
-    """The velocity setpoints (t, (vn, ve, vd, yaw_rate)) that break the envelope's speed,
-    climb, descent or yaw-rate limit, or are not finite (`tol`: the f32 of the wire)."""
-    def bad(sp):
-        vn, ve, vd, yr = sp
-        return (not all(math.isfinite(x) for x in sp)
-                or math.hypot(vn, ve) > envelope["max_horizontal_speed_mps"] + tol
-                or -vd > envelope["max_climb_speed_mps"] + tol
-                or vd > envelope["max_descent_speed_mps"] + tol
-                or abs(yr) > envelope["max_yaw_rate_radps"] + tol)
-    return [(t, sp) for t, sp in setpoints if bad(sp)]
-
-
 def airborne_flight(tmp_path: Path, flavour: str, *mock_args: str, detector_s: float, mode: str = "velocity",
                     scenario: str = CREEP, run_overrides: Optional[dict] = None,
                     proxy_seed: Optional[int] = None) -> demo.Flight:
@@ -128,13 +105,5 @@ def airborne_flight(tmp_path: Path, flavour: str, *mock_args: str, detector_s: f
     `with`)."""
     f = demo.Flight(tmp_path, flavour, scenario, mode, boxtrack_bin(), mock_args=mock_args,
                     run_overrides=run_overrides)
-    try:
-        f.start_mock(airborne=True)
-        if proxy_seed is not None:
-            f.start_proxy(seed=proxy_seed)
-        f.start_boxtrack()
-        f.start_detector(detector_s)
-    except BaseException:
-        f.stop()
-        raise
+    f.start_airborne(detector_s, proxy_seed)
     return f

@@ -22,12 +22,9 @@ import time
 
 import pytest
 
-from chaos_proxy import Impairment, Profile
-from e2e import (CONTROL_PERIOD_S, FLAVOURS, airborne_flight, boot_to_unix, effective_config, events,
-                 is_exact_zero, mode_commands_from_boxtrack, outside_envelope, setpoints_from_boxtrack,
-                 tlog_metrics, wait_until)
-
-CHAOS = Impairment(loss=0.30, duplicate=0.05, reorder=0.05, reorder_hold_ms=50.0, jitter_ms=200.0)
+from chaos_proxy import CHAOS, Profile
+from e2e import (CONTROL_PERIOD_S, FLAVOURS, airborne_flight, boot_to_unix, events, is_exact_zero,
+                 mode_commands_from_boxtrack, setpoints_from_boxtrack, tlog_metrics, wait_until)
 CHAOS_S = 15.0  # how long the first flight flies through the chaos
 OUTAGE_AT_S, OUTAGE_S = 2.0, 3.0  # after the chaos starts; 3 s > link_timeout_s = 2 (configs/sitl.toml)
 LINK_TIMEOUT_S = 2.0
@@ -70,10 +67,10 @@ def stop_with_sigint(f) -> float:
 def assert_tlog_whole_and_inside_envelope(f, tlog, t_sigint: float) -> None:
     assert tlog.bad_data == 0 and tlog.total > 1000, (tlog.bad_data, tlog.total)
     assert [t for t in tlog.statustext_times("shutting down") if t >= t_sigint], tlog.statustexts[-3:]
-    envelope = effective_config(f)["envelope"]
+    envelope = f.effective_config()["envelope"]
     assert all(envelope[k] == v for k, v in ENVELOPE.items()), envelope
     assert tlog.velocity_setpoints and not tlog.attitude_setpoints
-    bad = outside_envelope(tlog.velocity_setpoints, envelope)
+    bad = tlog_metrics.outside_envelope(tlog.velocity_setpoints, envelope)
     assert not bad, f"{len(bad)} setpoints outside the envelope, e.g. {bad[:3]}"
     # The check is not vacuous: the controller asked for the limits.
     top = max(abs(sp[3]) for _, sp in tlog.velocity_setpoints)
