@@ -215,9 +215,24 @@ def row(s: Sample) -> str:
             f"{f(s.lat_p99_us, '8.0f')} {f(s.cap_p50_ms, '10.1f')} {s.setpoint_hz:6.1f} {s.outages:7d}")
 
 
+def blocks(samples: List[Sample], n: int = 6) -> List[str]:
+    """The soak in `n` blocks of time: RSS at the block's end, mean CPU, the median p50 and
+    p99 and the worst p99 of its windows (the figures docs/run.md quotes)."""
+    size = max(1, len(samples) // n)
+    out = [f"{'until s':>8} {'RSS kB':>8} {'CPU %':>6} {'p50 µs':>7} {'p99 µs':>7} {'worst p99':>9} {'outages':>7}"]
+    for i in range(0, len(samples), size):
+        b = samples[i:i + size]
+        p50 = [s.lat_p50_us for s in b if s.lat_p50_us is not None]
+        p99 = [s.lat_p99_us for s in b if s.lat_p99_us is not None]
+        med = (lambda xs: f"{statistics.median(xs):7.0f}" if xs else f"{'–':>7}")
+        out.append(f"{b[-1].t_s:8.0f} {b[-1].rss_kb:8d} {statistics.mean(s.cpu_pct for s in b):6.2f} {med(p50)} "
+                   f"{med(p99)} {max(p99) if p99 else 0:9.0f} {b[-1].outages:7d}")
+    return out
+
+
 def summary(samples: List[Sample]) -> str:
     first, last = thirds(samples)
-    lines = [HEADER] + [row(s) for s in samples]
+    lines = [HEADER] + [row(s) for s in samples] + [""] + blocks(samples) + [""]
     rss = [s.rss_kb for s in samples]
     lines.append(f"RSS start {rss[0]} kB, end {rss[-1]} kB, max {max(rss)} kB; "
                  f"CPU mean {statistics.mean(s.cpu_pct for s in samples):.2f} % of a core")
@@ -230,10 +245,21 @@ def summary(samples: List[Sample]) -> str:
     return "\n".join(lines)
 
 
+def print_earlier(path: Path) -> int:
+    saved = json.loads(path.read_text())
+    samples = [Sample(**s) for s in saved["samples"]]
+    print(summary(samples))
+    failures = saved["failures"]
+    print(f"soak.py: {'FAILED' if failures else 'OK'} (earlier run, {path}): {len(samples)} samples, "
+          f"{samples[-1].outages} outages; load average at its end {saved.get('load')}; {failures or ''}")
+    return 1 if failures else 0
+
+
 # ----------------------------------------------------------------------------- main
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--minutes", type=float, required=True)
+    p.add_argument("--minutes", type=float, help="how long to fly (required unless --summary)")
+    p.add_argument("--summary", metavar="SOAK_JSON", help="print the table and verdict of an earlier soak's soak.json")
     p.add_argument("--autopilot", choices=["px4", "ardupilot"], default="px4")
     p.add_argument("--outage-every", type=float, default=120.0, metavar="S",
                    help="a 3-s link outage every S s of the soak (0: none); default 120")
@@ -241,6 +267,10 @@ def main(argv=None) -> int:
     p.add_argument("--out", help="directory for logs, tlog and soak.json (default: a new temp dir)")
     p.add_argument("--boxtrack", help="boxtrack binary (default $BOXTRACK_BIN or target/release/boxtrack)")
     a = p.parse_args(argv)
+    if a.summary:
+        return print_earlier(Path(a.summary))
+    if a.minutes is None:
+        p.error("--minutes is required")
     out = Path(a.out) if a.out else Path(tempfile.mkdtemp(prefix="boxtrack-soak-"))
     signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
     t = time.monotonic()
