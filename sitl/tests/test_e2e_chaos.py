@@ -77,6 +77,11 @@ def assert_tlog_whole_and_inside_envelope(f, tlog, t_sigint: float) -> None:
     assert top >= 0.9 * ENVELOPE["max_yaw_rate_radps"], f"the yaw-rate limit never acted ({top})"
 
 
+def since(counters: dict, before: dict) -> dict:
+    """The proxy's counts since `before` (a snapshot): what the chaos alone did."""
+    return {d: {k: v - before[d][k] for k, v in c.items() if k != "max_delay_ms"} for d, c in counters.items()}
+
+
 def assert_every_fault_happened(counters: dict, *kinds: str) -> None:
     for direction, c in counters.items():
         assert all(c[k] > 0 for k in kinds), (direction, c)
@@ -85,16 +90,18 @@ def assert_every_fault_happened(counters: dict, *kinds: str) -> None:
 @pytest.mark.parametrize("flavour", FLAVOURS)
 def test_a_lossy_jittery_link_is_flown_through_inside_the_envelope(flavour, tmp_path):
     with chaos_flight(tmp_path, flavour, detector_s=CHAOS_S + 10.0) as f:
+        calm = f.proxy.counters()
         t_chaos = time.time()
         f.proxy.apply(Profile.symmetric(CHAOS))
         wait_until(while_alive(f, lambda: mock_clock_past(f, t_chaos + CHAOS_S)), CHAOS_S + 10.0,
                    f"{CHAOS_S:.0f} s of chaos")
         t_sigint = stop_with_sigint(f)
-        counters = f.proxy.counters()
+        counters = since(f.proxy.counters(), calm)
         commands = f.mock.commands()
         tlog = tlog_metrics.read_tlog(f.tlog)
     assert_every_fault_happened(counters, "dropped_loss", "duplicated", "held_back", "out_of_order")
-    assert all(0.25 <= c["dropped_loss"] / c["received"] <= 0.35 for c in counters.values()), counters
+    # 30 % of ~750 datagrams up and ~2000 down: ±0.08 is more than 4.5 standard deviations.
+    assert all(0.22 <= c["dropped_loss"] / c["received"] <= 0.38 for c in counters.values()), counters
     assert_tlog_whole_and_inside_envelope(f, tlog, t_sigint)
     # Heartbeats still arrive often enough: no link loss, no override; boxtrack kept flying.
     said = [text for t, text in tlog.statustexts if t > t_chaos]
