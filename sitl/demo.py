@@ -22,7 +22,7 @@ Prints one JSON line: ``{"pos_err_pct_mean", "vel_rmse", "in_fov_pct", "dist_err
 ...}`` from ``tlog_metrics.py`` (boxtrack's tlog against the fake detector's and the mock's
 truth). Logs of every process are in ``--out``. Exit 0 if the flight completed.
 
-The ``Flight`` class is what the end-to-end tests (``tests/test_e2e_*.py``) drive.
+The ``Flight`` class is what the end-to-end tests (``tests/test_e2e_*.py``) and soak.py drive.
 """
 
 from __future__ import annotations

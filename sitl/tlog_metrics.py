@@ -83,6 +83,7 @@ class Tlog:
     velocity_setpoints: List[Tuple[float, Tuple[float, float, float, float]]] = field(default_factory=list)
     attitude_setpoints: List[Tuple[float, Tuple[float, float, float, float]]] = field(default_factory=list)
     mode_commands: List[float] = field(default_factory=list)  # COMMAND_LONG DO_SET_MODE sent
+    stream_requests: List[float] = field(default_factory=list)  # COMMAND_LONG SET_MESSAGE_INTERVAL sent
     heartbeats_out: List[float] = field(default_factory=list)
     heartbeats_in: List[Tuple[float, int]] = field(default_factory=list)  # (t, custom_mode)
     local_position: List[float] = field(default_factory=list)
@@ -172,6 +173,8 @@ def read_tlog(path) -> Tlog:
             out.attitude_setpoints.append((t, (m.body_roll_rate, m.body_pitch_rate, m.body_yaw_rate, m.thrust)))
         elif kind == "COMMAND_LONG" and ours and m.command == 176:
             out.mode_commands.append(t)
+        elif kind == "COMMAND_LONG" and ours and m.command == 511:
+            out.stream_requests.append(t)
         elif kind == "HEARTBEAT" and ours:
             out.heartbeats_out.append(t)
         elif kind == "HEARTBEAT" and comp == AUTOPILOT_COMPONENT:

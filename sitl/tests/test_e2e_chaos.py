@@ -11,8 +11,9 @@ in both flavours (docs/run.md):
   yaw rate, made tight here so that the controller meets them);
 * a lossy link that still carries heartbeats is not a link loss: boxtrack keeps flying;
 * an outage longer than link_timeout_s latches link loss link_timeout_s after the last
-  heartbeat; boxtrack then commands nothing and requests no mode, after the link is back
-  too, until the operator re-selects offboard/GUIDED; then it tracks again.
+  heartbeat; boxtrack asks for its telemetry streams again, and commands nothing and
+  requests no mode, after the link is back too, until the operator re-selects
+  offboard/GUIDED; then it tracks again.
 """
 
 from __future__ import annotations
@@ -138,6 +139,8 @@ def test_an_outage_latches_link_loss_and_only_the_operator_reengages(flavour, tm
     last_hb = max(t for t, _ in tlog.heartbeats_in if t < lost[0])
     assert LINK_TIMEOUT_S <= lost[0] - last_hb <= LINK_TIMEOUT_S + 3 * CONTROL_PERIOD_S, (lost[0], last_hb)
     assert [t for t, _ in tlog.heartbeats_in if t_back + 1.0 < t < t_reselect], "telemetry did not come back"
+    # After a link loss the telemetry streams are asked for again (SET_MESSAGE_INTERVAL, sent).
+    assert [t for t in tlog.stream_requests if t > lost[0]], "no stream request after the link loss"
     # Off from the latch until the operator: nothing that could move the vehicle, no mode request.
     reengaged = [t for t in tlog.statustext_times("re-engaged by operator") if t > t_reselect]
     assert reengaged, tlog.statustexts[-5:]
