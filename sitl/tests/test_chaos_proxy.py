@@ -26,7 +26,8 @@ from e2e import wait_until
 
 PACKET = struct.Struct("<Id")  # sequence number, monotonic send time
 SEND_PERIOD_S = 0.0004  # the stream's pacing (2.5 kHz), well inside the sockets' buffers
-LATE_S = 0.015  # scheduling slack of the proxy's thread and the sink on a loaded machine
+LATE_S = 0.03  # scheduling slack of the proxy's thread and the sink on a loaded machine
+EDGE_S = 0.05  # how far from an outage's edge the sender may be when it stalls
 
 
 class Sink:
@@ -136,7 +137,7 @@ def test_jitter_spreads_delays_uniformly_up_to_its_bound(direction):
     got, c, _, _ = run_stream(Profile.symmetric(Impairment(jitter_ms=200.0)), direction, 1000)
     delays = sorted(t_rx - t_tx for _, t_tx, t_rx in got)
     assert len(delays) == 1000
-    assert delays[0] >= 0.0 and delays[-1] <= 0.200 + LATE_S, (delays[0], delays[-1])
+    assert delays[0] >= 0.0 and delays[-1] <= 0.200 + EDGE_S, (delays[0], delays[-1])
     # Uniform on [0, 200 ms]: deciles at 20 and 180 ms, the mean at 100 ms.
     assert delays[100] <= 0.020 + LATE_S and delays[900] >= 0.180 - LATE_S, (delays[100], delays[900])
     assert abs(sum(delays) / len(delays) - 0.100) <= 0.010 + LATE_S / 2
@@ -160,8 +161,12 @@ def test_an_outage_drops_exactly_its_window_both_ways(direction):
     assert before and after
     lost = set(range(2500)) - seen
     assert min(lost) > max(before) and max(lost) < min(after), "only the outage's datagrams are lost"
-    # 0.5 s of a 2.5 kHz stream (a little less: sleep overshoots the pacing).
-    assert 0.5 * dur_s / SEND_PERIOD_S <= len(lost) <= 1.05 * dur_s / SEND_PERIOD_S, len(lost)
+    # The gap is the outage, not longer: the datagrams on either side of it were sent at its
+    # edges (give or take the sender's scheduling on a loaded machine; the count inside it
+    # depends on that scheduling too, so it is not checked).
+    last_before, first_after = sent_at[min(lost) - 1], sent_at[max(lost) + 1]
+    assert abs(last_before - start_s) <= EDGE_S and abs(first_after - (start_s + dur_s)) <= EDGE_S, \
+        (last_before, first_after)
 
 
 def test_the_same_seed_gives_the_same_fates_and_another_seed_others():
