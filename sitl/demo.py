@@ -22,7 +22,7 @@ Prints one JSON line: ``{"pos_err_pct_mean", "vel_rmse", "in_fov_pct", "dist_err
 ...}`` from ``tlog_metrics.py`` (boxtrack's tlog against the fake detector's and the mock's
 truth). Logs of every process are in ``--out``. Exit 0 if the flight completed.
 
-The ``Flight`` class is what the end-to-end tests (``tests/test_e2e_*.py``) drive.
+The ``Flight`` class is what the end-to-end tests (``tests/test_e2e_*.py``) and soak.py drive.
 """
 
 from __future__ import annotations
@@ -48,7 +48,8 @@ ROOT = SITL.parent
 sys.path.insert(0, str(SITL / "tests"))
 sys.path.insert(0, str(SITL))
 
-from harness import MockHandle, free_udp_port, start_mock  # noqa: E402
+from harness import AP_GUIDED, AP_LOITER, PX4_OFFBOARD, Companion, MockHandle, free_udp_port, start_mock  # noqa: E402
+from chaos_proxy import ChaosProxy, Profile  # noqa: E402
 import tlog_metrics  # noqa: E402
 
 PYTHON = sys.executable
@@ -120,6 +121,22 @@ class Proc:
                 self.cond.wait(min(remaining, 0.5))
         raise RuntimeError(f"{self.name}: no line matching {pattern!r} on std{stream} within {timeout:.0f} s "
                            f"(exit code {self.p.poll()}); stderr tail:\n" + "\n".join(self.lines["err"][-15:]))
+
+    def count(self, pattern: str, stream: str = "err") -> int:
+        rx = re.compile(pattern)
+        with self.cond:
+            return sum(1 for line in self.lines[stream] if rx.search(line))
+
+    def wait_count(self, pattern: str, n: int, timeout: float, stream: str = "err") -> None:
+        """Until `n` lines of `stream` match `pattern` (the n-th occurrence of an event)."""
+        deadline = time.monotonic() + timeout
+        with self.cond:
+            while self.count(pattern, stream) < n:
+                remaining = deadline - time.monotonic()
+                if remaining <= 0 or not self.alive():
+                    raise RuntimeError(f"{self.name}: fewer than {n} lines matching {pattern!r} within "
+                                       f"{timeout:.0f} s (exit code {self.p.poll()})")
+                self.cond.wait(min(remaining, 0.5))
 
     def wait_exit(self, timeout: float) -> int:
         try:
@@ -266,6 +283,8 @@ class Flight:
         self.fly: Optional[Proc] = None
         self.boxtrack: Optional[Proc] = None
         self.detector: Optional[Proc] = None
+        self.proxy: Optional[ChaosProxy] = None
+        self._operator: Optional[Companion] = None
         self.tlog = self.out / "flight.tlog"
         if self.tlog.exists():  # boxtrack run refuses to overwrite a tlog; this one is ours
             self.tlog.unlink()
@@ -279,9 +298,51 @@ class Flight:
         hold mode (no fly.py needed: the fault tests start from there)."""
         extra = ["--start-airborne", f"{max(start_height_m(self.scenario), 1.0):.2f}"] if airborne else []
         self.mock = start_mock("-v", *extra, *self.mock_args, autopilot=self.autopilot, hb_rate=self.hb_rate,
-                               mavsdk=True, extra_links=1, workdir=self.out, truth=True, log_commands=True)
+                               mavsdk=True, extra_links=2, workdir=self.out, truth=True, log_commands=True)
         self.t_mock_start = time.time()
         return self.mock
+
+    def start_proxy(self, profile: Profile = Profile(), seed: int = 0) -> ChaosProxy:
+        """A chaos proxy between boxtrack and the mock (before start_boxtrack): boxtrack's link
+        goes through it. `self.proxy.apply(...)` changes its faults in flight."""
+        self.proxy = ChaosProxy(self.mock.companion_port, profile=profile, seed=seed).start()
+        return self.proxy
+
+    def link_port(self) -> int:
+        """Where boxtrack sends: the proxy if there is one, else the mock."""
+        return self.proxy.port if self.proxy is not None else self.mock.companion_port
+
+    def operator(self) -> Companion:
+        """A ground station (255/190) on the mock's second extra link, not through any proxy."""
+        if self._operator is None:
+            self._operator = Companion(self.mock.extra_ports[1], source_system=255, source_component=190)
+        return self._operator
+
+    def reselect(self, timeout: float = 10.0) -> None:
+        """The operator's re-selection of offboard/GUIDED (docs/run.md: what re-arms boxtrack).
+        PX4 switches straight to OFFBOARD; ArduPilot, whose vehicle may still be in GUIDED,
+        goes to LOITER first and back, as an edge into GUIDED is what counts."""
+        steps = [(PX4_OFFBOARD, lambda op: op.set_mode_px4(6))] if self.autopilot == "px4" else \
+            [(AP_LOITER, lambda op: op.set_mode_ap(AP_LOITER)), (AP_GUIDED, lambda op: op.set_mode_ap(AP_GUIDED))]
+        op = self.operator()
+        for mode, request in steps:
+            self._request_until_accepted(op, mode, request)
+            op.heartbeat(lambda m: m.custom_mode == mode, timeout)
+
+    RESELECT_TRIES = 5
+
+    def _request_until_accepted(self, op: Companion, mode: int, request) -> None:
+        """A refusal for now (PX4: no setpoint stream yet; boxtrack's proof of life starts at
+        the first HOLD heartbeat it hears and may still be in flight) is tried again at the
+        next heartbeat, as an operator would; any other refusal is an error."""
+        for _ in range(self.RESELECT_TRIES):
+            result = request(op)
+            if result == 0:  # MAV_RESULT_ACCEPTED
+                return
+            if result != 1:  # MAV_RESULT_TEMPORARILY_REJECTED
+                break
+            op.heartbeat(timeout=5.0)
+        raise RuntimeError(f"the operator's mode request {mode} was refused (MAV_RESULT {result})")
 
     def start_fly(self, watch_s: float, timeout: float = 60.0) -> None:
         """fly.py: arm, take off to the scenario's start height; returns once airborne."""
@@ -296,7 +357,7 @@ class Flight:
         path.write_text("# generated by sitl/demo.py\n" + toml_dumps(cfg))
         env = dict(os.environ, BOXTRACK_LOG=os.environ.get("BOXTRACK_LOG", "info"), NO_COLOR="1")
         self.boxtrack = Proc("boxtrack", [self.bin, "run", "--config", path,
-                                          "--link", f"udpout:127.0.0.1:{self.mock.companion_port}",
+                                          "--link", f"udpout:127.0.0.1:{self.link_port()}",
                                           "--detections", f"udp:127.0.0.1:{self.det_port}",
                                           "--tlog", self.tlog], self.out, env=env)
         self.boxtrack.wait_line(r"boxtrack run started", 10.0)
@@ -313,10 +374,28 @@ class Flight:
         line = self.detector.wait_line(r"^STARTED ", start_timeout, stream="out")
         return float(line.split()[1])
 
+    def start_airborne(self, detector_s: float, proxy_seed: Optional[int] = None) -> None:
+        """Mock in the air, boxtrack engaged, the fake detector playing for `detector_s`; with
+        `proxy_seed`, boxtrack's link through a (calm) chaos proxy. Stops all on a failure."""
+        try:
+            self.start_mock(airborne=True)
+            if proxy_seed is not None:
+                self.start_proxy(seed=proxy_seed)
+            self.start_boxtrack()
+            self.start_detector(detector_s)
+        except BaseException:
+            self.stop()
+            raise
+
     def stop(self) -> None:
         for p in (self.detector, self.boxtrack, self.fly):
             if p is not None:
                 p.stop()
+        if self._operator is not None:
+            self._operator.close()
+            self._operator = None
+        if self.proxy is not None:
+            self.proxy.stop()
         if self.mock is not None:
             self.mock.stop()
 
@@ -331,6 +410,12 @@ class Flight:
         rows, meta = tlog_metrics.read_target_truth(self.target_truth)
         return tlog_metrics.score(tlog_metrics.read_tlog(self.tlog), rows, meta,
                                   tlog_metrics.VehicleTruth(self.mock.truth))
+
+    def effective_config(self) -> dict:
+        """The configuration boxtrack flies: `boxtrack check-config` of run.toml."""
+        out = subprocess.run([str(self.bin), "check-config", str(self.out / "run.toml")],
+                             capture_output=True, text=True, check=True).stdout
+        return tomllib.loads(out)
 
     def fly_summary(self) -> dict:
         line = self.fly.find(r"^\{", stream="out") if self.fly else None

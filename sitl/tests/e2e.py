@@ -97,16 +97,13 @@ def first_applied_setpoint(commands: List[dict]) -> Optional[dict]:
 
 
 def airborne_flight(tmp_path: Path, flavour: str, *mock_args: str, detector_s: float, mode: str = "velocity",
-                    scenario: str = CREEP, run_overrides: Optional[dict] = None) -> demo.Flight:
+                    scenario: str = CREEP, run_overrides: Optional[dict] = None,
+                    proxy_seed: Optional[int] = None) -> demo.Flight:
     """A flight that starts in the air (mock --start-airborne), boxtrack engaged and the fake
-    detector running for `detector_s`. The caller stops it (use it in a `with`)."""
+    detector running for `detector_s`. With `proxy_seed`, boxtrack's link goes through a
+    chaos proxy (calm until the caller applies a profile). The caller stops it (use it in a
+    `with`)."""
     f = demo.Flight(tmp_path, flavour, scenario, mode, boxtrack_bin(), mock_args=mock_args,
                     run_overrides=run_overrides)
-    try:
-        f.start_mock(airborne=True)
-        f.start_boxtrack()
-        f.start_detector(detector_s)
-    except BaseException:
-        f.stop()
-        raise
+    f.start_airborne(detector_s, proxy_seed)
     return f
