@@ -67,6 +67,8 @@ pub const TUNING_KEYS: &[&str] = &[
     "controller.angle_law.gain_mps_per_rad",
     "controller.angle_law.max_mps",
     "controller.angle_law.min_target_speed_mps",
+    "controller.keep_out",
+    "controller.closing_gate",
 ];
 
 /// The keys of `[estimator]` and `[controller]` that say what the user knows: the target's

@@ -6,7 +6,7 @@
 //! that with the angle law's sign reversed it does not), the distance to d_exp, and that
 //! the target stays centred.
 
-use boxtrack::controller::{ControllerConfig, Envelope, EnvelopeConfig, Ibvs};
+use boxtrack::controller::{ControllerConfig, Envelope, EnvelopeConfig, Ibvs, VehicleLimits};
 use boxtrack::estimator::{idx, Estimate, StateCovariance, StateVector};
 use boxtrack::geometry::{rot_z, wrap_pi, CameraMount, Frame, VehicleState, R_nv};
 use nalgebra::{UnitQuaternion, Vector3};
@@ -70,7 +70,7 @@ fn true_estimate(t_s: f64, r_c: &Vector3<f64>, yaw_rad: f64, r_q: &Vector3<f64>,
 fn fly(case: &Case) -> Trace {
     let cfg = ControllerConfig::default();
     let psi_exp = cfg.angle_law.side.psi_exp_rad();
-    let mut ibvs = Ibvs::new(cfg).unwrap();
+    let mut ibvs = Ibvs::new(cfg, VehicleLimits::from_envelope(&EnvelopeConfig::default())).unwrap();
     if case.reversed_law {
         ibvs = ibvs.with_reversed_angle_law();
     }
@@ -199,4 +199,83 @@ fn with_the_angle_law_sign_reversed_psi_runs_away() {
             tr.psi_err_end_rad.to_degrees()
         );
     }
+}
+
+/// A target that drives straight at the camera: it stands `start_m` in front of the camera
+/// (farther than d_exp, so the range loop is closing in), then from 2 s accelerates at
+/// `accel_mps2` towards the camera up to `speed_mps` and keeps coming for the rest of the
+/// 20 s.
+/// The true state is the estimate. Returns the smallest camera-to-target distance (m) and
+/// whether the keep-out acted.
+fn fly_head_on(cfg: ControllerConfig, start_m: f64, speed_mps: f64, accel_mps2: f64, vehicle_tau_s: f64) -> (f64, bool) {
+    let envelope_cfg = EnvelopeConfig { max_distance_from_home_m: 1000.0, ..EnvelopeConfig::default() };
+    let ibvs = Ibvs::new(cfg, VehicleLimits::from_envelope(&envelope_cfg)).unwrap();
+    let mut envelope = Envelope::new(envelope_cfg).unwrap();
+    let home = Vector3::zeros();
+    // The camera looks north at the target, which will come south.
+    let mut r_q = Vector3::new(start_m, 0.0, -TARGET_HEIGHT_M);
+    let mut r_c = Vector3::new(0.0, 0.0, -TARGET_HEIGHT_M - 0.5);
+    let mut yaw = 0.0;
+    let mut v_c = Vector3::zeros();
+    let mut speed = 0.0;
+    let (mut min_range_m, mut acted) = (f64::INFINITY, false);
+    for k in 0..(20.0 / DT_S).round() as usize {
+        let t = k as f64 * DT_S;
+        if t >= 2.0 {
+            speed = (speed + accel_mps2 * DT_S).min(speed_mps);
+        }
+        let v_q = Vector3::new(-speed, 0.0, 0.0);
+        let vehicle = VehicleState {
+            r_ned_m: r_c,
+            v_ned_mps: v_c,
+            q_nb: UnitQuaternion::from_euler_angles(0.0, 0.0, yaw),
+            w_b_radps: Vector3::zeros(),
+        };
+        let out = ibvs.command(&true_estimate(t, &r_c, yaw, &r_q, &v_q), &vehicle);
+        acted |= out.keep_out.is_some_and(|k| k.acted);
+        // A target that has passed beside the camera has no usable depth: the flight core
+        // then holds, and so does this loop.
+        let sp = match out.fault {
+            None => envelope.limit(out.setpoint, &vehicle, home, DT_S).setpoint,
+            Some(_) => envelope.hold(&vehicle, home, DT_S).setpoint,
+        };
+        v_c += (sp.v_ned_mps - v_c) * (DT_S / vehicle_tau_s);
+        r_c += v_c * DT_S;
+        yaw = wrap_pi(yaw + sp.yaw_rate_radps * DT_S);
+        r_q += v_q * DT_S;
+        min_range_m = min_range_m.min((r_c - r_q).norm());
+    }
+    (min_range_m, acted)
+}
+
+#[test]
+fn a_head_on_target_is_held_outside_the_keep_out() {
+    // WHY: a target that drives at the vehicle must never reach it (issue 9: min range ≥
+    // 0.5 d_exp). GIVEN a target 8–20 m ahead (the range loop closing in) that starts
+    // driving at the camera at car speeds (≤ 4 m/s, the design's) with a car's 1.5 m/s²,
+    // with the vehicle's velocity lag at a multirotor's 0.3 s and at the keep-out's assumed
+    // 0.5 s, WHEN the controller flies it with its defaults, THEN the distance never falls
+    // below the keep-out radius — and without the keep-out it does, so the keep-out is what
+    // holds it. (The keep-out predicts with the estimate's constant target velocity: a
+    // target that accelerates at the vehicle as hard as the envelope lets the vehicle
+    // accelerate, 3 m/s², gets to 2.45 m of the 2.75 m from 12 m at 4 m/s; docs/controller.md.)
+    const ACCEL_MPS2: f64 = 1.5;
+    let cfg = ControllerConfig::default();
+    let radius_m = cfg.keep_out.fraction_of_d_exp * cfg.d_exp_m;
+    let mut without_fell_inside = false;
+    for start_m in [8.0, 12.0, 20.0] {
+        for speed_mps in [2.5, 4.0] {
+            for vehicle_tau_s in [0.3, 0.5] {
+                let (with_m, acted) = fly_head_on(cfg, start_m, speed_mps, ACCEL_MPS2, vehicle_tau_s);
+                let mut off = cfg;
+                off.keep_out.enabled = false;
+                let (without_m, _) = fly_head_on(off, start_m, speed_mps, ACCEL_MPS2, vehicle_tau_s);
+                let tag = format!("from {start_m} m at {speed_mps} m/s, τ {vehicle_tau_s} s");
+                eprintln!("{tag}: min range {with_m:.2} m with the keep-out (acted {acted}), {without_m:.2} m without");
+                assert!(with_m >= radius_m, "{tag}: {with_m:.2} m < {radius_m} m");
+                without_fell_inside |= without_m < radius_m;
+            }
+        }
+    }
+    assert!(without_fell_inside, "no case needed the keep-out: the test proves nothing");
 }

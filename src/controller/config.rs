@@ -114,6 +114,84 @@ impl Validate for AngleLawConfig {
     }
 }
 
+/// The keep-out around the target (`keep_out`; docs/controller.md, "The keep-out"): the
+/// commanded closing speed along the line of sight is at most what the vehicle can still
+/// stop from before the keep-out radius, judged on a conservative range and closing speed.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct KeepOutConfig {
+    /// Whether the keep-out acts (off: the law as before, for the ablation).
+    pub enabled: bool,
+    /// The keep-out radius as a fraction of d_exp. Default 0.5: the envelope's min-range
+    /// target, "never a near pass" (issue 9).
+    pub fraction_of_d_exp: f64,
+    /// The vehicle's velocity response time constant the stopping distance assumes (s): the
+    /// range lost while the velocity follows a new setpoint is this × the closing speed.
+    /// Default 0.5: a multirotor's velocity loop (~0.3 s) plus its attitude lag and the
+    /// setpoint's own delay, rounded up; a slower vehicle is slower to stop.
+    pub response_time_s: f64,
+    /// Standard deviations of the estimated range held against the margin: an uncertain
+    /// range counts as closer. Default 1.
+    pub range_sigmas: f64,
+    /// Standard deviations of the estimated closing speed (from the target velocity's
+    /// covariance) added to it: an uncertain closing speed counts as faster. Default 1.
+    pub closing_sigmas: f64,
+}
+
+impl Default for KeepOutConfig {
+    fn default() -> Self {
+        Self { enabled: true, fraction_of_d_exp: 0.5, response_time_s: 0.5, range_sigmas: 1.0, closing_sigmas: 1.0 }
+    }
+}
+
+impl Validate for KeepOutConfig {
+    fn check(&self, key: &str, errors: &mut ConfigErrors) {
+        errors.check(ConfigError::in_range(key, "fraction_of_d_exp", self.fraction_of_d_exp, 0.0, 1.0));
+        errors.check(ConfigError::positive(key, "response_time_s", self.response_time_s));
+        errors.check(ConfigError::in_range(key, "range_sigmas", self.range_sigmas, 0.0, 10.0));
+        errors.check(ConfigError::in_range(key, "closing_sigmas", self.closing_sigmas, 0.0, 10.0));
+    }
+}
+
+/// The centring gate on closing range (`ibvs`; docs/controller.md): the gain on a range
+/// error that asks to close (target too far) is scaled down while the target is off the
+/// image centre, so that after a re-engagement or a blackout the vehicle first turns the
+/// target back to the centre (aiming at the prediction) and only then closes. Opening range
+/// (target too close) is never gated.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ClosingGateConfig {
+    /// Whether the gate acts.
+    pub enabled: bool,
+    /// Image-plane error `|(x1, x2) − (x1*, x2*)|` (normalised coordinates) up to which
+    /// range closes at the full gain. Default 0.1 (5.7° off the aim point), beyond what
+    /// steady tracking leaves.
+    pub full_gain_below: f64,
+    /// Image-plane error from which range is not closed at all (the gain falls linearly in
+    /// between). Default 0.3 (16.7°): a target that far off is where a re-engagement or a
+    /// blackout left it, not where tracking holds it.
+    pub zero_gain_above: f64,
+}
+
+impl Default for ClosingGateConfig {
+    fn default() -> Self {
+        Self { enabled: true, full_gain_below: 0.1, zero_gain_above: 0.3 }
+    }
+}
+
+impl Validate for ClosingGateConfig {
+    fn check(&self, key: &str, errors: &mut ConfigErrors) {
+        errors.check(ConfigError::positive(key, "full_gain_below", self.full_gain_below));
+        errors.check(ConfigError::finite(key, "zero_gain_above", self.zero_gain_above));
+        if self.zero_gain_above <= self.full_gain_below {
+            errors.push(ConfigError::new(
+                ConfigError::key(key, "zero_gain_above"),
+                format!("must be above full_gain_below ({}), got {}", self.full_gain_below, self.zero_gain_above),
+            ));
+        }
+    }
+}
+
 /// The IBVS law (DESIGN.md, "Controller").
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -144,6 +222,10 @@ pub struct ControllerConfig {
     pub rank_tol_rel: f64,
     /// The viewing-angle law.
     pub angle_law: AngleLawConfig,
+    /// The keep-out around the target.
+    pub keep_out: KeepOutConfig,
+    /// The centring gate on closing range.
+    pub closing_gate: ClosingGateConfig,
 }
 
 impl Default for ControllerConfig {
@@ -158,6 +240,8 @@ impl Default for ControllerConfig {
             max_feedback_speed_mps: 5.0,
             rank_tol_rel: 1e-6,
             angle_law: AngleLawConfig::default(),
+            keep_out: KeepOutConfig::default(),
+            closing_gate: ClosingGateConfig::default(),
         }
     }
 }
@@ -172,6 +256,8 @@ impl Validate for ControllerConfig {
         errors.check(ConfigError::positive(key, "max_feedback_speed_mps", self.max_feedback_speed_mps));
         errors.check(ConfigError::in_range(key, "rank_tol_rel", self.rank_tol_rel, 1e-15, 0.1));
         self.angle_law.check(&ConfigError::key(key, "angle_law"), errors);
+        self.keep_out.check(&ConfigError::key(key, "keep_out"), errors);
+        self.closing_gate.check(&ConfigError::key(key, "closing_gate"), errors);
     }
 }
 
@@ -294,6 +380,8 @@ mod tests {
             ("[controller]\ndofs = \"gimbal\"\n[envelope]\n", "controller.dofs"),
             ("[controller]\nlambda = 1.0\n[envelope]\n", "controller.lambda"),
             ("[controller]\n[envelope]\nmax_accel_mps2 = 0.0\n", "envelope.max_accel_mps2"),
+            ("[controller.keep_out]\nresponse_time_s = 0.0\n[envelope]\n", "controller.keep_out.response_time_s"),
+            ("[controller.closing_gate]\nzero_gain_above = 0.05\n[envelope]\n", "controller.closing_gate.zero_gain_above"),
             ("[controller]\n[envelope]\nmin_altitude_m = 200.0\n", "envelope.max_altitude_m"),
         ];
         for (text, key) in cases {

@@ -31,6 +31,22 @@
 //! target the `1/Z` feature asks for a closing speed growing like `Z²`); then
 //! `ė = −λ k e + (1 − k) L r` with the reported `feedback_scale` k.
 //!
+//! # Centring before closing (`ClosingGateConfig`)
+//! The range error is `e3 = x3 − 1/d_exp`; `e3 < 0` (too far) asks to close. Its gain is
+//! scaled by `g(|e_xy|)`, `e_xy = (x1 − x1*, x2 − x2*)`: 1 up to `full_gain_below`, falling
+//! linearly to 0 at `zero_gain_above`, so that after a re-engagement or a blackout the
+//! vehicle turns the target (the prediction, while there are no boxes) back to the centre
+//! before it closes range; `e3 > 0` (too close) is never gated. The solve then gives
+//! `ė = −λ [e1, e2, g e3]` where it gave `−λ e`. The output's `closing_gain` is `g`.
+//!
+//! # The keep-out (`keep_out`)
+//! Last, the commanded NED velocity's closing speed along the line of sight is bounded so
+//! that the vehicle can still stop outside `fraction · d_exp`, on a conservative range and
+//! closing speed (`keep_out` module doc). It acts on the whole command — feedback,
+//! feed-forward and the viewing-angle law — so the retreat starts as soon as the estimated
+//! closing speed needs it, before the angle law has taken the vehicle round the target.
+//! `camera_twist` is what is finally commanded (its linear part rotated back from NED).
+//!
 //! Reduction to the paper: with D = {v_y, v_z, ω_x, ω_y, ω_z} there are no linear
 //! components outside D and x, so `r = [v_ψ, 0, …]` and
 //! `[v_cy, v_cz, ω] = −λ L̂⁺ e − L̂⁺ L_x v_ψ + [V̂_qy, V̂_qz, 0, 0, 0]`: the paper's law plus
@@ -52,7 +68,8 @@ use nalgebra::{linalg::SVD, SMatrix, SVector, Vector3};
 
 use crate::config::{ConfigError, Validate};
 use crate::controller::angle::{viewing_angle_rad, AngleLaw};
-use crate::controller::config::{ControllerConfig, FeedForward, DOF_VX};
+use crate::controller::config::{ClosingGateConfig, ControllerConfig, FeedForward, DOF_VX};
+use crate::controller::keep_out::{Approach, KeepOut, KeepOutOutcome, VehicleLimits};
 use crate::controller::Setpoint;
 use crate::estimator::{idx, Estimate};
 use crate::geometry::VehicleState;
@@ -147,6 +164,10 @@ pub struct IbvsOutput {
     /// Norm of the commanded angular velocity a multirotor cannot realise (rad/s): all of
     /// `ω` except its component about NED down.
     pub unrealised_w_radps: f64,
+    /// The centring gate's factor on a closing range error (1: not gated).
+    pub closing_gain: f64,
+    /// What the keep-out allowed and did (`None` when the geometry gave it nothing to judge).
+    pub keep_out: Option<KeepOutOutcome>,
     /// Set when the output is the hold because the law could not run.
     pub fault: Option<IbvsFault>,
 }
@@ -162,6 +183,8 @@ impl IbvsOutput {
             rank: 0,
             feedback_scale: 0.0,
             unrealised_w_radps: 0.0,
+            closing_gain: 0.0,
+            keep_out: None,
             fault: Some(fault),
         }
     }
@@ -172,12 +195,16 @@ impl IbvsOutput {
 pub struct Ibvs {
     cfg: ControllerConfig,
     angle_law: AngleLaw,
+    keep_out: KeepOut,
 }
 
 impl Ibvs {
-    pub fn new(cfg: ControllerConfig) -> Result<Self, ConfigError> {
+    /// The controller for `cfg`, on a vehicle whose setpoints pass through an envelope with
+    /// `limits` (the keep-out plans its braking within them).
+    pub fn new(cfg: ControllerConfig, limits: VehicleLimits) -> Result<Self, ConfigError> {
         cfg.validate("controller")?;
-        Ok(Self { cfg, angle_law: AngleLaw::new(cfg.angle_law) })
+        let keep_out = KeepOut::new(cfg.keep_out, cfg.d_exp_m, limits);
+        Ok(Self { cfg, angle_law: AngleLaw::new(cfg.angle_law), keep_out })
     }
 
     /// The same controller with the viewing-angle law's sign reversed (it diverges). Only
@@ -206,6 +233,8 @@ impl Ibvs {
             return IbvsOutput::hold(IbvsFault::BadDepth);
         }
         let error = s - self.desired_feature();
+        let closing_gain = closing_gain(&self.cfg.closing_gate, &error);
+        let gated_error = Vector3::new(error.x, error.y, error.z * closing_gain);
         let L = interaction_matrix(s.x, s.y, s.z);
         let v_ff_e = self.feed_forward(est);
 
@@ -228,7 +257,7 @@ impl Ibvs {
             }
         }
         r_fixed[DOF_VX] = v_psi_mps;
-        let b = -self.cfg.gain_lambda_per_s * error - L * r_fixed;
+        let b = -self.cfg.gain_lambda_per_s * gated_error - L * r_fixed;
         let Some(sol) = least_squares(&L, mask, &b, self.cfg.rank_tol_rel) else {
             return IbvsOutput::hold(IbvsFault::SolveFailed);
         };
@@ -239,7 +268,13 @@ impl Ibvs {
         for j in 0..3 {
             twist[j] += v_ff_e[j];
         }
-        let (setpoint, unrealised_w_radps) = setpoint_from_twist(est, &twist);
+        let (mut setpoint, unrealised_w_radps) = setpoint_from_twist(est, &twist);
+        let keep_out = Approach::from_estimate(est, vehicle, &self.cfg.keep_out)
+            .map(|a| self.keep_out.apply(setpoint.v_ned_mps, &a));
+        if let Some(k) = keep_out.filter(|k| k.acted) {
+            setpoint.v_ned_mps = k.v_ned_mps;
+            twist.fixed_rows_mut::<3>(0).copy_from(&(est.R_ne.inverse() * k.v_ned_mps));
+        }
         if !setpoint.is_finite() || !unrealised_w_radps.is_finite() {
             return IbvsOutput::hold(IbvsFault::SolveFailed);
         }
@@ -252,6 +287,8 @@ impl Ibvs {
             rank: sol.rank,
             feedback_scale,
             unrealised_w_radps,
+            closing_gain,
+            keep_out,
             fault: None,
         }
     }
@@ -268,6 +305,21 @@ impl Ibvs {
         } else {
             Vector3::zeros()
         }
+    }
+}
+
+/// The centring gate's factor on a range error `error.z` (module doc): 1 unless the error
+/// asks to close (`< 0`) while the image-plane error is beyond `full_gain_below`.
+fn closing_gain(cfg: &ClosingGateConfig, error: &Vector3<f64>) -> f64 {
+    if !cfg.enabled || error.z >= 0.0 {
+        return 1.0;
+    }
+    let e_xy = error.x.hypot(error.y);
+    let g = (cfg.zero_gain_above - e_xy) / (cfg.zero_gain_above - cfg.full_gain_below);
+    if g.is_finite() {
+        g.clamp(0.0, 1.0)
+    } else {
+        0.0
     }
 }
 
@@ -303,7 +355,20 @@ fn setpoint_from_twist(est: &Estimate, twist: &Twist) -> (Setpoint, f64) {
 mod tests {
     use super::*;
     use crate::controller::config::{DofSet, DOF_VY, DOF_VZ, DOF_WX, DOF_WY, DOF_WZ};
+    use crate::controller::config::EnvelopeConfig;
     use nalgebra::{Rotation3, UnitQuaternion};
+
+    fn limits() -> VehicleLimits {
+        VehicleLimits::from_envelope(&EnvelopeConfig::default())
+    }
+
+    /// The law alone: no keep-out and no centring gate (the tests of the least-squares law
+    /// check `ė = −λ e` exactly, which both deliberately change).
+    fn law_only(mut cfg: ControllerConfig) -> ControllerConfig {
+        cfg.keep_out.enabled = false;
+        cfg.closing_gate.enabled = false;
+        cfg
+    }
 
     /// A tiny deterministic generator (xorshift), so the random tests are reproducible.
     struct Rng(u64);
@@ -374,7 +439,8 @@ mod tests {
             t_s: 0.0,
             frame: crate::geometry::Frame::Level,
             x,
-            P: crate::estimator::StateCovariance::identity(),
+            // A confident estimate (1 mm, 1 mm/s): the keep-out judges it by its point value.
+            P: crate::estimator::StateCovariance::identity() * 1e-6,
             R_ne,
             r_q_ned_m: r_q,
             v_q_ned_mps: R_ne * v_q_e,
@@ -407,9 +473,9 @@ mod tests {
     fn check_exact_rate(dofs: DofSet, angle_law: bool) {
         let mut rng = Rng(0x1234_5678_9abc_def1);
         // The feedback bound would (correctly) slow the error down at range: not here.
-        let mut cfg = ControllerConfig { dofs, max_feedback_speed_mps: 1e9, ..ControllerConfig::default() };
+        let mut cfg = law_only(ControllerConfig { dofs, max_feedback_speed_mps: 1e9, ..ControllerConfig::default() });
         cfg.angle_law.enabled = angle_law;
-        let ibvs = Ibvs::new(cfg).unwrap();
+        let ibvs = Ibvs::new(cfg, limits()).unwrap();
         let mut saw_angle_law = false;
         for _ in 0..200 {
             let z = rng.uniform(2.0, 20.0);
@@ -451,7 +517,7 @@ mod tests {
     fn paper_set_is_the_minimum_norm_relative_solution() {
         // The 3×5 solution δ = u − [V̂_q; 0] on D is the minimum-norm one: orthogonal to the
         // null space of L_D, i.e. in the row space: δ_D = L_Dᵀ y for some y.
-        let ibvs = Ibvs::new(ControllerConfig { dofs: DofSet::Paper, ..ControllerConfig::default() }).unwrap();
+        let ibvs = Ibvs::new(law_only(ControllerConfig { dofs: DofSet::Paper, ..ControllerConfig::default() }), limits()).unwrap();
         let p = Vector3::new(1.0, -0.5, 6.0);
         let v_q = Vector3::new(1.0, 0.2, -2.0);
         let est = estimate(p, v_q, Rotation3::identity(), true);
@@ -467,10 +533,10 @@ mod tests {
         assert!((L_D.transpose() * y - delta).norm() < 1e-9, "δ not in the row space");
         // And the feed-forward passes through: at zero error with the angle law off, the
         // camera moves with the target and does not rotate.
-        let mut cfg = ControllerConfig { dofs: DofSet::Paper, ..ControllerConfig::default() };
+        let mut cfg = law_only(ControllerConfig { dofs: DofSet::Paper, ..ControllerConfig::default() });
         cfg.angle_law.enabled = false;
         let est = estimate(Vector3::new(0.0, 0.0, 5.5), v_q, Rotation3::identity(), true);
-        let out = Ibvs::new(cfg).unwrap().command(&est, &hover());
+        let out = Ibvs::new(cfg, limits()).unwrap().command(&est, &hover());
         assert!(out.error.norm() < 1e-12);
         assert!((out.camera_twist.fixed_rows::<3>(0) - v_q).norm() < 1e-12, "{:?}", out.camera_twist);
         assert!(out.camera_twist.fixed_rows::<3>(3).norm() < 1e-12);
@@ -498,7 +564,7 @@ mod tests {
         // Level camera of a vehicle facing east: camera z = east, x = south, y = down.
         let R_ne = crate::geometry::R_nv(std::f64::consts::FRAC_PI_2, &crate::geometry::CameraMount::default());
         let est = estimate(Vector3::new(0.5, 0.2, 7.0), Vector3::new(1.0, 0.0, 2.0), R_ne, false);
-        let out = Ibvs::new(ControllerConfig::default()).unwrap().command(&est, &hover());
+        let out = Ibvs::new(ControllerConfig::default(), limits()).unwrap().command(&est, &hover());
         let v = out.camera_twist;
         assert!((out.setpoint.v_ned_mps - R_ne * Vector3::new(v[0], v[1], v[2])).norm() < 1e-12);
         assert!((out.setpoint.yaw_rate_radps - v[DOF_WY]).abs() < 1e-12);
@@ -511,7 +577,7 @@ mod tests {
 
     #[test]
     fn bad_estimates_give_the_hold() {
-        let ibvs = Ibvs::new(ControllerConfig::default()).unwrap();
+        let ibvs = Ibvs::new(ControllerConfig::default(), limits()).unwrap();
         let good = estimate(Vector3::new(0.5, 0.2, 7.0), Vector3::new(1.0, 0.0, 2.0), Rotation3::identity(), true);
         let mut nan = good;
         nan.x[idx::X1] = f64::NAN;
@@ -539,9 +605,9 @@ mod tests {
 
     #[test]
     fn far_target_feedback_is_bounded_keeping_direction_and_feed_forward() {
-        let mut cfg = ControllerConfig::default();
+        let mut cfg = law_only(ControllerConfig::default());
         cfg.angle_law.enabled = false;
-        let ibvs = Ibvs::new(cfg).unwrap();
+        let ibvs = Ibvs::new(cfg, limits()).unwrap();
         let v_q = Vector3::new(1.5, 0.0, 2.0);
         let est = estimate(Vector3::new(3.0, 2.0, 30.0), v_q, Rotation3::identity(), true);
         let out = ibvs.command(&est, &hover());
@@ -556,7 +622,7 @@ mod tests {
 
     #[test]
     fn angle_law_acts_only_on_a_confident_moving_target() {
-        let ibvs = Ibvs::new(ControllerConfig::default()).unwrap();
+        let ibvs = Ibvs::new(ControllerConfig::default(), limits()).unwrap();
         // Level camera facing east (R_nv for yaw 90°), target ahead moving north at 3 m/s:
         // the camera is west of it, on its left (ψ = −90°) — then rotate the target's
         // velocity so that ψ is off by 30°.
@@ -586,7 +652,7 @@ mod tests {
         let mut est = estimate(Vector3::new(0.4, -0.1, 8.0), Vector3::new(0.5, 0.0, 1.0), R_ne, true);
         est.frame = crate::geometry::Frame::Camera;
         for dofs in [DofSet::Multirotor, DofSet::Paper] {
-            let out = Ibvs::new(ControllerConfig { dofs, ..ControllerConfig::default() }).unwrap().command(&est, &hover());
+            let out = Ibvs::new(ControllerConfig { dofs, ..ControllerConfig::default() }, limits()).unwrap().command(&est, &hover());
             let w_ned = R_ne * out.camera_twist.fixed_rows::<3>(3);
             assert!((out.setpoint.yaw_rate_radps - w_ned.z).abs() < 1e-12);
             assert!((out.unrealised_w_radps - w_ned.xy().norm()).abs() < 1e-12);
@@ -597,13 +663,41 @@ mod tests {
     }
 
     #[test]
+    fn an_off_centre_target_is_centred_before_range_is_closed() {
+        // WHY: after a re-engagement or a blackout the target can be far off the centre;
+        // closing range then swings the vehicle at a target it is not looking at. GIVEN a
+        // target too far (10 m for d_exp 5.5) at x1 = 0.4, 0.2 and 0.05 off the centre, WHEN
+        // the law commands, THEN the centring proceeds at −λ e in every case while the range
+        // error is driven at −λ g e3 with g = 0, 0.5, 1; and a target too close (4 m) is
+        // opened from at the full gain however far off the centre it is.
+        let mut cfg = ControllerConfig { max_feedback_speed_mps: 1e9, ..ControllerConfig::default() };
+        cfg.angle_law.enabled = false;
+        cfg.keep_out.enabled = false;
+        let ibvs = Ibvs::new(cfg, limits()).unwrap();
+        let lambda = cfg.gain_lambda_per_s;
+        // The level camera of a vehicle facing north: ω_y is the yaw rate.
+        let level_north = crate::geometry::R_nv(0.0, &crate::geometry::CameraMount::default());
+        for (z_m, x1, want_gain) in [(10.0, 0.4, 0.0), (10.0, 0.2, 0.5), (10.0, 0.05, 1.0), (4.0, 0.4, 1.0)] {
+            let est = estimate(Vector3::new(x1 * z_m, 0.0, z_m), Vector3::zeros(), level_north, true);
+            let out = ibvs.command(&est, &hover());
+            assert!((out.closing_gain - want_gain).abs() < 1e-12, "z {z_m} x1 {x1}: gain {}", out.closing_gain);
+            let got = e_dot(&est, &out.camera_twist, &Vector3::zeros());
+            let e = out.error;
+            let want = -lambda * Vector3::new(e.x, e.y, want_gain * e.z);
+            assert!((got - want).norm() < 1e-9, "z {z_m} x1 {x1}: ė {got:?} vs {want:?}");
+            // Centring always proceeds: the vehicle turns towards the target (right, +yaw).
+            assert!(out.setpoint.yaw_rate_radps > 0.0, "z {z_m} x1 {x1}");
+        }
+    }
+
+    #[test]
     fn feed_forward_modes() {
         let v_q = Vector3::new(0.0, 0.0, 3.0);
         let at_goal = |confident| estimate(Vector3::new(0.0, 0.0, 5.5), v_q, Rotation3::identity(), confident);
         let fwd = |ff, confident| {
             let mut cfg = ControllerConfig { feed_forward: ff, ..ControllerConfig::default() };
             cfg.angle_law.enabled = false;
-            Ibvs::new(cfg).unwrap().command(&at_goal(confident), &hover()).camera_twist[DOF_VZ]
+            Ibvs::new(cfg, limits()).unwrap().command(&at_goal(confident), &hover()).camera_twist[DOF_VZ]
         };
         assert!((fwd(FeedForward::Always, false) - 3.0).abs() < 1e-12);
         assert!((fwd(FeedForward::Confident, true) - 3.0).abs() < 1e-12);

@@ -1,14 +1,16 @@
 //! The controller: image-based visual servoing with the estimated target velocity as
 //! feed-forward, then the safety envelope.
 //!
-//! Owns: the IBVS law (`ibvs`), the viewing-angle law, and the limits every setpoint passes
+//! Owns: the IBVS law (`ibvs`), the viewing-angle law, the keep-out around the target
+//! (`keep_out`), and the limits every setpoint passes
 //! through (`envelope`). Must never: do I/O, read a clock, or output a non-finite number.
 //!
 //! # Public interface (the contract `sim` and `run` are written against)
-//! - `Ibvs::new(cfg: ControllerConfig) -> Result<Ibvs, ConfigError>`;
+//! - `Ibvs::new(cfg: ControllerConfig, limits: VehicleLimits) -> Result<Ibvs, ConfigError>`
+//!   (`VehicleLimits::from_envelope(&EnvelopeConfig)`: the keep-out brakes within them);
 //!   `Ibvs::command(&self, est: &Estimate, vehicle: &VehicleState) -> IbvsOutput`
 //!   (`IbvsOutput.setpoint: Setpoint` plus diagnostics: feature error, ψ, whether the angle
-//!   law acted).
+//!   law acted, the centring gate's factor, what the keep-out allowed and did).
 //! - `Envelope::new(cfg: EnvelopeConfig) -> Result<Envelope, ConfigError>`;
 //!   `Envelope::limit(&mut self, wanted: Setpoint, vehicle: &VehicleState, home_ned_m:
 //!   Vector3<f64>, dt_s: f64) -> Limited` (the setpoint to send and which limits acted);
@@ -20,6 +22,7 @@
 //!   (serde, `deny_unknown_fields`, every field defaulted; `Validate` names the bad key).
 //!
 //! Layout: `ibvs` (the law and the interaction matrix), `angle` (the viewing-angle law),
+//! `keep_out` (the stopping-distance bound on the closing speed),
 //! `envelope` (the limits), `config` (serde + validation of `[controller]` and `[envelope]`).
 
 use nalgebra::Vector3;
@@ -29,10 +32,12 @@ pub mod body_rate;
 pub mod config;
 pub mod envelope;
 pub mod ibvs;
+pub mod keep_out;
 
-pub use config::{AngleLawConfig, ControllerConfig, DofSet, EnvelopeConfig, FeedForward, Side};
+pub use config::{AngleLawConfig, ClosingGateConfig, ControllerConfig, DofSet, EnvelopeConfig, FeedForward, KeepOutConfig, Side};
 pub use envelope::{Envelope, LimitFlags, Limited};
 pub use ibvs::{Ibvs, IbvsFault, IbvsOutput, Twist};
+pub use keep_out::{KeepOut, KeepOutOutcome, VehicleLimits};
 
 /// What the vehicle is asked to do: a velocity in NED and a yaw rate.
 #[derive(Debug, Clone, Copy, PartialEq)]

@@ -46,6 +46,7 @@ use crate::camera::Intrinsics;
 use crate::config::ConfigError;
 use crate::controller::body_rate::{BodyRateConfig, BodyRateLoop, ThrustSemantics};
 use crate::controller::ibvs::IbvsFault;
+use crate::controller::keep_out::VehicleLimits;
 use crate::controller::{ControllerConfig, Envelope, EnvelopeConfig, Ibvs, Setpoint};
 use crate::detection::Frame;
 use crate::estimator::{Estimate, EstimatorConfig, TargetEstimator};
@@ -263,7 +264,7 @@ impl FlightCore {
             sup: Supervisor::new(cfg.runtime),
             vehicle: VehicleTracker::new(VehicleConfig::default()).with_autopilot_override(cfg.autopilot),
             target: TargetTrack::new(estimator, cfg.runtime.max_boxes_per_frame),
-            ibvs: Ibvs::new(cfg.controller)?,
+            ibvs: Ibvs::new(cfg.controller, VehicleLimits::from_envelope(&cfg.envelope))?,
             envelope: Envelope::new(cfg.envelope)?,
             body_rate: None,
             autopilot: None,
