@@ -119,12 +119,19 @@ pub fn table(results: &[CellResult], summary: &Summary) -> String {
         s.push_str(&format!("{:<name_w$}", r.name));
         for c in &cols {
             let v = r.worst[c.key];
-            let mark = if c.meets(v) { " " } else { "*" };
+            let mark = if r.meets(c) { " " } else { "*" };
             s.push_str(&format!(" {:>7}{mark}", fmt(c, v)));
         }
         s.push_str(&format!("  {}\n", if r.misses.is_empty() { "-".to_owned() } else { r.misses.join(",") }));
     }
-    s.push_str(&format!("\n{} of {} cells meet every target (* marks a miss).", summary.meeting_targets, summary.cells));
+    s.push_str(&format!(
+        "\n{} of {} cells meet every target (* marks a miss of the cell's target: blackouts ≥ {} s loosen pos% to ≤3, p95% to ≤15 and vel to ≤0.5; a steady target ({}) with noise ≤ {} px tightens vel to ≤0.15; blackouts ask reacq% 100).",
+        summary.meeting_targets,
+        summary.cells,
+        crate::sim::envelope::LONG_BLACKOUT_S,
+        crate::sim::envelope::MANOEUVRE_FREE.join(", "),
+        crate::sim::envelope::TIGHT_VELOCITY_MAX_NOISE_PX,
+    ));
     let by: Vec<String> = summary.meeting_by_metric.iter().map(|(k, n)| format!("{k} {n}")).collect();
     s.push_str(&format!(" Cells meeting each: {}.\n", by.join(", ")));
     s.push_str("Worst cell per metric:");

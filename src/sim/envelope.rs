@@ -37,8 +37,15 @@
 //! # Targets (judged on the worst seed; a NaN fails)
 //! in view ≥ 99 %, position error mean ≤ 2 % and p95 ≤ 5 % of range, velocity RMSE ≤ 0.30
 //! m/s, min range ≥ 0.5 d_exp, ANEES ≤ 2 × 14.45 (twice the upper edge of the 95 % band of
-//! χ²(6), the band of a one-run average), no resets outside blackouts. The envelope reports
-//! them; it judges nothing that flies.
+//! χ²(6), the band of a one-run average), no resets outside blackouts. A cell's own
+//! conditions change three of them ([`CellClass`], issue 9's table):
+//! - blackouts of 2 s or more (the condition's or the scenario's own): the prediction through
+//!   them is judged too, so mean ≤ 3 %, p95 ≤ 15 %, velocity RMSE ≤ 0.5 m/s;
+//! - otherwise, a target without manoeuvres ([`MANOEUVRE_FREE`]) and detector noise ≤ 5 px:
+//!   velocity RMSE ≤ 0.15 m/s (a constant-velocity filter matched to the motion);
+//! - any blackouts: every one re-acquired (`reacquired_pct` = 100).
+//!
+//! The envelope reports them; it judges nothing that flies.
 //!
 //! Deterministic: every run is a function of its cell and seed, so the result does not depend
 //! on the number of threads or the order they finish in.
@@ -58,6 +65,45 @@ pub const SCENARIOS: &[&str] = &["paper", "figure8", "stop-and-go", "occlusions"
 
 /// A reset this long after a blackout's end still counts as the blackout's.
 pub const BLACKOUT_GRACE_S: f64 = 1.0;
+
+/// The scenarios whose target holds a near-constant velocity (gentle turns, no stops): the
+/// cells where a constant-velocity filter is the right model and the velocity target is
+/// tighter ([`CellClass`]).
+pub const MANOEUVRE_FREE: &[&str] = &["paper", "occlusions"];
+
+/// Blackouts at least this long are judged on the looser targets ([`CellClass`]).
+pub const LONG_BLACKOUT_S: f64 = 2.0;
+
+/// Detector noise up to which a manoeuvre-free cell is held to the tighter velocity target.
+pub const TIGHT_VELOCITY_MAX_NOISE_PX: f64 = 5.0;
+
+/// What about a cell changes its targets (module doc, "Targets").
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+pub struct CellClass {
+    /// The detector has blackouts (the condition's or the scenario's own).
+    pub blackouts: bool,
+    /// Some blackout lasts [`LONG_BLACKOUT_S`] or more.
+    pub long_blackouts: bool,
+    /// A [`MANOEUVRE_FREE`] scenario with noise ≤ [`TIGHT_VELOCITY_MAX_NOISE_PX`].
+    pub steady_target: bool,
+}
+
+impl CellClass {
+    pub fn of(scenario_name: &str, scenario: &Scenario) -> Self {
+        let d = &scenario.detector;
+        let longest_s = d
+            .occlusions
+            .iter()
+            .map(|o| o[1])
+            .chain(d.random_occlusions.iter().map(|r| r.duration_s[1]))
+            .fold(0.0, f64::max);
+        Self {
+            blackouts: longest_s > 0.0,
+            long_blackouts: longest_s >= LONG_BLACKOUT_S,
+            steady_target: MANOEUVRE_FREE.contains(&scenario_name) && d.edge_noise_px <= TIGHT_VELOCITY_MAX_NOISE_PX,
+        }
+    }
+}
 
 /// One change to a scenario.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
@@ -325,10 +371,32 @@ pub fn columns() -> [Column; 9] {
 }
 
 impl Column {
-    /// Whether `v` meets the target (true without one; a NaN fails one).
+    /// The target in a cell of class `k` (module doc, "Targets"): the column's own, but
+    /// looser where long blackouts make the prediction part of the judged track, tighter
+    /// for the velocity of a steady target, and a re-acquisition target where there are
+    /// blackouts.
+    pub fn target_in(&self, k: &CellClass) -> Option<f64> {
+        match self.key {
+            "pos_mean_pct" if k.long_blackouts => Some(3.0),
+            "pos_p95_pct" if k.long_blackouts => Some(15.0),
+            "vel_rmse" if k.long_blackouts => Some(0.5),
+            "vel_rmse" if k.steady_target => Some(0.15),
+            "reacquired_pct" if k.blackouts => Some(100.0),
+            _ => self.target,
+        }
+    }
+
+    /// Whether `v` meets the column's own target.
     pub fn meets(&self, v: f64) -> bool {
-        match (self.target, self.better) {
+        self.meets_target(v, self.target)
+    }
+
+    /// Whether `v` meets `target` (true without one; a NaN fails one, except a
+    /// `reacquired_pct` NaN, which means no blackout ended).
+    pub fn meets_target(&self, v: f64, target: Option<f64>) -> bool {
+        match (target, self.better) {
             (None, _) => true,
+            (Some(_), _) if v.is_nan() && self.key == "reacquired_pct" => true,
             (Some(t), Better::Higher) => v >= t,
             (Some(t), Better::Lower) => v <= t,
         }
@@ -356,16 +424,21 @@ impl Column {
     /// How far `v` is from the target, ≥ 0 (0: met; 1: about twice as far off as allowed;
     /// ∞ for a NaN). `None` for a column without a target.
     pub fn badness(&self, v: f64) -> Option<f64> {
-        let t = self.target?;
+        self.badness_against(v, self.target)
+    }
+
+    /// [`Column::badness`] against `target` (a cell's own, [`Column::target_in`]).
+    pub fn badness_against(&self, v: f64, target: Option<f64>) -> Option<f64> {
+        let t = target?;
+        if self.meets_target(v, target) {
+            return Some(0.0);
+        }
         if v.is_nan() {
             return Some(f64::INFINITY);
         }
-        if self.meets(v) {
-            return Some(0.0);
-        }
         Some(match (self.key, self.better) {
             // 10 points of view per step.
-            ("in_view_pct", _) => (t - v) / 10.0,
+            ("in_view_pct" | "reacquired_pct", _) => (t - v) / 10.0,
             ("resets_outside", _) => (1.0 + v).log2(),
             (_, Better::Lower) => (v / t).log2(),
             (_, Better::Higher) => (t / v.max(1e-9)).log2(),
@@ -390,17 +463,37 @@ pub struct CellResult {
     pub mean: std::collections::BTreeMap<&'static str, f64>,
     /// The 95 % band of the seeds' mean ANEES (χ²(6M)/M).
     pub anees_band: (f64, f64),
+    /// What about the cell changes its targets.
+    pub class: CellClass,
+    /// Per column with one, the cell's target ([`Column::target_in`]).
+    pub targets: std::collections::BTreeMap<&'static str, f64>,
     /// Columns whose target the worst seed misses.
     pub misses: Vec<&'static str>,
     pub meets_targets: bool,
 }
 
 impl CellResult {
+    /// The cell's target for a column (`None` if it has none here).
+    pub fn target(&self, c: &Column) -> Option<f64> {
+        self.targets.get(c.key).copied()
+    }
+
+    /// Whether the worst seed meets the cell's target for a column.
+    pub fn meets(&self, c: &Column) -> bool {
+        c.meets_target(self.worst[c.key], self.target(c))
+    }
+
     fn new(cell: &Cell, runs: Vec<RunFigures>) -> Self {
         let mut worst = std::collections::BTreeMap::new();
         let mut mean = std::collections::BTreeMap::new();
         let mut misses = Vec::new();
+        let class = CellClass::of(&cell.scenario_name, &cell.scenario);
+        let mut targets = std::collections::BTreeMap::new();
         for c in columns() {
+            let target = c.target_in(&class);
+            if let Some(t) = target {
+                targets.insert(c.key, t);
+            }
             let vals: Vec<f64> = runs.iter().map(c.get).collect();
             let w = vals.iter().copied().reduce(|a, b| c.worse(a, b)).unwrap_or(f64::NAN);
             let finite: Vec<f64> = vals.iter().copied().filter(|v| !v.is_nan()).collect();
@@ -409,7 +502,7 @@ impl CellResult {
             } else {
                 vals.iter().sum::<f64>() / vals.len().max(1) as f64
             };
-            if !c.meets(w) {
+            if !c.meets_target(w, target) {
                 misses.push(c.key);
             }
             worst.insert(c.key, w);
@@ -424,6 +517,8 @@ impl CellResult {
             duration_s: cell.scenario.duration_s,
             anees_band: anees_band(runs.len()),
             meets_targets: misses.is_empty(),
+            class,
+            targets,
             misses,
             runs,
             worst,
@@ -472,9 +567,10 @@ pub struct Summary {
     pub cells: usize,
     pub runs: usize,
     pub meeting_targets: usize,
-    /// Per column with a target, the cells whose worst seed meets it.
+    /// Per column with a target, the cells whose worst seed meets their target.
     pub meeting_by_metric: std::collections::BTreeMap<&'static str, usize>,
     pub worst: Vec<Worst>,
+    /// The columns' own targets; a cell's may differ (`CellResult::targets`).
     pub targets: std::collections::BTreeMap<&'static str, f64>,
 }
 
@@ -485,7 +581,9 @@ pub fn summarise(results: &[CellResult]) -> Summary {
     for c in columns() {
         if let Some(t) = c.target {
             targets.insert(c.key, t);
-            meeting_by_metric.insert(c.key, results.iter().filter(|r| c.meets(r.worst[c.key])).count());
+        }
+        if results.iter().any(|r| r.target(&c).is_some()) {
+            meeting_by_metric.insert(c.key, results.iter().filter(|r| r.meets(&c)).count());
         }
         let mut best: Option<(&CellResult, f64)> = None;
         for r in results {
@@ -558,7 +656,7 @@ pub fn heat_map(results: &[CellResult]) -> String {
     let mut s = format!(
         "<svg xmlns=\"http://www.w3.org/2000/svg\" width=\"{width}\" height=\"{height}\" font-family=\"sans-serif\" font-size=\"11\">\n<rect width=\"100%\" height=\"100%\" fill=\"white\"/>\n"
     );
-    s.push_str("<text x=\"4\" y=\"14\" font-size=\"13\">boxtrack envelope: worst seed per cell (green: meets the target; yellow→red: further off; grey: no target)</text>\n");
+    s.push_str("<text x=\"4\" y=\"14\" font-size=\"13\">boxtrack envelope: worst seed per cell (green: meets the cell's target; yellow→red: further off; grey: no target; header: the column's own target, which long blackouts loosen and a steady target tightens)</text>\n");
     for (j, c) in cols.iter().enumerate() {
         let x = name_w + sq_w * j as f64 + sq_w / 2.0;
         let t = c.target.map(|t| format!("{}{}", if c.better == Better::Higher { "≥" } else { "≤" }, fmt(c, t))).unwrap_or_default();
@@ -575,7 +673,7 @@ pub fn heat_map(results: &[CellResult]) -> String {
             let x = name_w + sq_w * j as f64;
             s.push_str(&format!(
                 "<rect x=\"{x}\" y=\"{y}\" width=\"{sq_w}\" height=\"{sq_h}\" fill=\"{}\" stroke=\"white\"/><text x=\"{}\" y=\"{}\" text-anchor=\"middle\">{}</text>\n",
-                colour(c.badness(v)),
+                colour(c.badness_against(v, r.target(c))),
                 x + sq_w / 2.0,
                 y + sq_h - 5.0,
                 xml_escape(&fmt(c, v))
@@ -632,6 +730,31 @@ mod tests {
         assert_eq!(s.controller.d_exp_m, 12.0);
         let (_, l) = Condition::Latency { s: 0.08 }.apply(&base);
         assert_eq!(l, 0.08);
+    }
+
+    #[test]
+    fn a_cells_conditions_set_its_targets() {
+        let cells = grid(None, 40.0).unwrap();
+        let targets = |name: &str| {
+            let cell = cells.iter().find(|c| c.name == name).unwrap_or_else(|| panic!("{name}"));
+            let k = CellClass::of(&cell.scenario_name, &cell.scenario);
+            let t = |key: &str| columns().iter().find(|c| c.key == key).unwrap().target_in(&k);
+            (t("pos_mean_pct"), t("pos_p95_pct"), t("vel_rmse"), t("reacquired_pct"))
+        };
+        assert_eq!(targets("paper:base"), (Some(2.0), Some(5.0), Some(0.15), None));
+        assert_eq!(targets("paper:noise-8px"), (Some(2.0), Some(5.0), Some(0.30), None));
+        assert_eq!(targets("paper:blackout-1s"), (Some(2.0), Some(5.0), Some(0.15), Some(100.0)));
+        assert_eq!(targets("paper:blackout-2s"), (Some(3.0), Some(15.0), Some(0.5), Some(100.0)));
+        assert_eq!(targets("figure8:dropout-40%+blackout-4s"), (Some(3.0), Some(15.0), Some(0.5), Some(100.0)));
+        // occlusions' own blackouts are 2-3 s.
+        assert_eq!(targets("occlusions:base"), (Some(3.0), Some(15.0), Some(0.5), Some(100.0)));
+        assert_eq!(targets("u-turn:base"), (Some(2.0), Some(5.0), Some(0.30), None));
+        let vel = columns()[3];
+        assert!(vel.meets_target(0.2, Some(0.3)) && !vel.meets_target(0.2, Some(0.15)));
+        let reacq = columns()[6];
+        assert!(reacq.meets_target(f64::NAN, Some(100.0)), "no blackout ended: nothing to re-acquire");
+        assert!(!reacq.meets_target(50.0, Some(100.0)));
+        assert_eq!(reacq.badness_against(90.0, Some(100.0)), Some(1.0));
     }
 
     #[test]
