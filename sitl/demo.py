@@ -318,16 +318,33 @@ class Flight:
             self._operator = Companion(self.mock.extra_ports[1], source_system=255, source_component=190)
         return self._operator
 
-    def reselect(self, timeout: float = 10.0) -> None:
+    def reselect(self, timeout: float = 10.0, heartbeats_each: int = 1) -> None:
         """The operator's re-selection of offboard/GUIDED (docs/run.md: what re-arms boxtrack).
         PX4 switches straight to OFFBOARD; ArduPilot, whose vehicle may still be in GUIDED,
-        goes to LOITER first and back, as an edge into GUIDED is what counts."""
+        goes to LOITER first and back, as an edge into GUIDED is what counts. Each mode is
+        held for `heartbeats_each` of the operator's heartbeats: boxtrack sees the edge only
+        if a heartbeat of the mode before it reaches it, which a lossy link may not deliver."""
         steps = [(PX4_OFFBOARD, lambda op: op.set_mode_px4(6))] if self.autopilot == "px4" else \
             [(AP_LOITER, lambda op: op.set_mode_ap(AP_LOITER)), (AP_GUIDED, lambda op: op.set_mode_ap(AP_GUIDED))]
         op = self.operator()
         for mode, request in steps:
             self._request_until_accepted(op, mode, request)
-            op.heartbeat(lambda m: m.custom_mode == mode, timeout)
+            for _ in range(heartbeats_each):
+                op.heartbeat(lambda m: m.custom_mode == mode, timeout)
+
+    def reselect_until(self, pattern: str, attempts: int = 3, wait_s: float = 5.0, heartbeats_each: int = 2) -> str:
+        """Re-selects, as an operator does who sees nothing happen, until boxtrack prints a
+        line matching `pattern` (at most `attempts` times; each waits `wait_s`). Returns
+        the line. Through a lossy link one selection can go unseen: every attempt is still
+        the operator's, so "only the operator re-engages" holds."""
+        for attempt in range(1, attempts + 1):
+            self.reselect(heartbeats_each=heartbeats_each)
+            try:
+                return self.boxtrack.wait_line(pattern, wait_s)
+            except RuntimeError:
+                if attempt == attempts:
+                    raise
+        raise AssertionError("unreachable")
 
     RESELECT_TRIES = 5
 

@@ -123,8 +123,9 @@ def test_an_outage_latches_link_loss_and_only_the_operator_reengages(flavour, tm
         wait_until(while_alive(f, lambda: mock_clock_past(f, t_back + QUIET_S)), OUTAGE_S + QUIET_S + 10.0,
                    f"{QUIET_S:.0f} s of mock time after the outage")
         t_reselect = time.time()
-        f.reselect()
-        f.boxtrack.wait_line(r"re-engaged by operator", 10.0)
+        # 30 % of the heartbeats are lost on boxtrack's side: the LOITER before GUIDED may not
+        # reach it (no edge, no re-engagement: as it should be), so the operator tries again.
+        f.reselect_until(r"re-engaged by operator")
         wait_until(while_alive(f, lambda: len(applied_moving_after(f.mock.commands(), t_reselect)) >= 100), 15.0,
                    "100 tracking setpoints applied after the operator's re-selection")
         t_sigint = stop_with_sigint(f)
