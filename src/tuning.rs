@@ -58,6 +58,8 @@ pub const TUNING_KEYS: &[&str] = &[
     "estimator.target.heading_std_deg",
     "estimator.target.heading_velocity_std_deg",
     "estimator.target.heading_std_unknown_deg",
+    "estimator.target.heading_from_aspect",
+    "estimator.target.heading_rate_std_dps",
     // The controller's gains and laws.
     "controller.gain_lambda_per_s",
     "controller.feed_forward",

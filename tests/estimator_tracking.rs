@@ -123,3 +123,66 @@ fn under_tilt_derolling_fixes_the_flat_model_and_the_box_model_needs_none() {
     assert!(derolled < 0.4 * raw, "flat: {raw} -> {derolled}");
     assert!(boxed < 0.4 * raw && boxed < 0.12, "box model {boxed}");
 }
+
+/// A camera 6 m up, tilted 30° down, 10.8 m from a car driving across its view at 1 m/s,
+/// 2 px of edge noise, the vehicle hovering alongside: mean position error (% of range)
+/// after 20 s, with the box model's heading from the box's shape (the default) and from
+/// the chord of travel. Seen from above, the range error of the area channel lies along
+/// the ground, so a 1.5-m chord of travel turned the box model by 50–70°, the model then
+/// predicted a car seen end-on, and range was 10–20 % out (docs/estimator.md, "The box
+/// model's heading").
+fn tilted_camera_error_pct(heading_from_aspect: bool) -> f64 {
+    use boxtrack::estimator::synthetic::{project_box, Rng};
+    use boxtrack::geometry::VehicleState;
+    use nalgebra::{UnitQuaternion, Vector3};
+    let k = Intrinsics::default();
+    let mount = CameraMount::forward(-30f64.to_radians(), Vector3::zeros());
+    let mut cfg = EstimatorConfig::default();
+    cfg.target.heading_from_aspect = heading_from_aspect;
+    let t = cfg.target;
+    let mut est = TargetEstimator::new(cfg, k, mount).unwrap();
+    est.set_ground_d(Some(0.0));
+    let mut rng = Rng::new(7);
+    let dt_s = 1.0 / 30.0;
+    let (mut sum, mut n) = (0.0, 0.0);
+    for i in 0..3000 {
+        let t_s = i as f64 * dt_s;
+        let centre = Vector3::new(0.0, t_s, -0.5 * t.height_m);
+        let r_c = Vector3::new(10.8, t_s, -6.0);
+        let q_nb = UnitQuaternion::from_euler_angles(0.0, 0.0, std::f64::consts::PI);
+        let vehicle = VehicleState { r_ned_m: r_c, v_ned_mps: Vector3::new(0.0, 1.0, 0.0), q_nb, w_b_radps: Vector3::zeros() };
+        let mut corners = Vec::new();
+        for a in [-0.5, 0.5] {
+            for b in [-0.5, 0.5] {
+                for c in [-0.5, 0.5] {
+                    corners.push(centre + Vector3::new(b * t.width_m, a * t.length_m, c * t.height_m));
+                }
+            }
+        }
+        let R_nc = q_nb.to_rotation_matrix() * mount.R_bc;
+        let mut bbox = project_box(&k, &R_nc.inverse(), &r_c, &corners);
+        if let Some(b) = bbox.as_mut() {
+            b.x0 += 2.0 * rng.normal();
+            b.x1 += 2.0 * rng.normal();
+            b.y0 += 2.0 * rng.normal();
+            b.y1 += 2.0 * rng.normal();
+        }
+        est.step(t_s, &vehicle, bbox.as_ref()).unwrap();
+        let e = est.estimate().expect("a box in every frame");
+        if t_s >= 20.0 {
+            sum += (e.r_q_ned_m - centre).norm() / (centre - r_c).norm() * 100.0;
+            n += 1.0;
+        }
+    }
+    sum / n
+}
+
+#[test]
+fn a_tilted_camera_holds_range_with_the_heading_from_the_box_shape() {
+    let aspect = tilted_camera_error_pct(true);
+    let chord = tilted_camera_error_pct(false);
+    println!("tilted camera: box-shape heading {aspect:.2} %, chord heading {chord:.2} %");
+    assert!(aspect < 1.0, "box-shape heading: mean position error {aspect:.2} % of range");
+    // What the mechanism is for: the chord's heading loses range here.
+    assert!(chord > 3.0 * aspect, "chord heading {chord:.2} % against box-shape heading {aspect:.2} %");
+}

@@ -110,8 +110,9 @@ pub struct TargetConfig {
     /// model's heading is held and the point its next heading is measured from follows the
     /// target.
     pub heading_min_speed_mps: f64,
-    /// The box model's heading is the direction of the target's estimated displacement over
-    /// its last `heading_baseline_m` of travel (m), not of its instantaneous velocity: the
+    /// With `heading_from_aspect` off: the box model's heading is the direction of the
+    /// target's estimated displacement over its last `heading_baseline_m` of travel (m), not
+    /// of its instantaneous velocity: the
     /// heading is the box model's input, not a state, and velocity noise fed straight into it
     /// moves the predicted box, which moves the velocity — a loop that lost the target on
     /// `paper` (an 11° error at 0.8 m/s changes a car side's box area by 5%, 2.4σ). Over
@@ -123,18 +124,25 @@ pub struct TargetConfig {
     /// heading's effect, `R_box += J_ψ J_ψᵀ σ_ψ²` with `J_ψ = ∂h/∂ψ` — the heading is a
     /// parameter of h that the filter does not estimate, so its error is measurement error.
     pub heading_std_deg: f64,
-    /// Above the speed at which the velocity's direction is known to this (deg, σ_v/speed),
-    /// the heading is the velocity's: no lag in a turn (the chord of `heading_baseline_m`
+    /// With `heading_from_aspect` off: above the speed at which the velocity's direction is
+    /// known to this (deg, σ_v/speed), the heading is the velocity's: no lag in a turn (the chord of `heading_baseline_m`
     /// lags by half its angle, 4.5° on a 9.5-m circle).
     pub heading_velocity_std_deg: f64,
     /// The same before the target has moved, while its long side is assumed to face the
     /// camera (deg).
     pub heading_std_unknown_deg: f64,
+    /// The box model's heading is a belief of its own, measured by each box's shape and by
+    /// the velocity's direction (`TargetEstimator::update_heading_bayes`), instead of the
+    /// chord of travel. Off: the chord (`heading_baseline_m`).
+    pub heading_from_aspect: bool,
+    /// How fast the heading's belief loses what it knew (deg per √s: a random walk): a
+    /// car's turn of 20 °/s is followed within about a second.
+    pub heading_rate_std_dps: f64,
 }
 
 impl Default for TargetConfig {
     fn default() -> Self {
-        Self { shape: Shape::Box, length_m: 4.6, width_m: 1.8, height_m: 1.5, heading_min_speed_mps: 0.5, heading_baseline_m: 1.5, heading_std_deg: 0.5, heading_velocity_std_deg: 3.0, heading_std_unknown_deg: 10.0 }
+        Self { shape: Shape::Box, length_m: 4.6, width_m: 1.8, height_m: 1.5, heading_min_speed_mps: 0.5, heading_baseline_m: 1.5, heading_std_deg: 0.5, heading_velocity_std_deg: 3.0, heading_std_unknown_deg: 10.0, heading_from_aspect: true, heading_rate_std_dps: 20.0 }
     }
 }
 
@@ -155,6 +163,7 @@ impl Validate for TargetConfig {
         errors.check(ConfigError::in_range(key, "heading_std_deg", self.heading_std_deg, 0.0, 90.0));
         errors.check(ConfigError::in_range(key, "heading_velocity_std_deg", self.heading_velocity_std_deg, 0.0, 90.0));
         errors.check(ConfigError::in_range(key, "heading_std_unknown_deg", self.heading_std_unknown_deg, 0.0, 90.0));
+        errors.check(ConfigError::in_range(key, "heading_rate_std_dps", self.heading_rate_std_dps, 0.0, 360.0));
     }
 }
 

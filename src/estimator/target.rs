@@ -340,17 +340,7 @@ impl MeasurementContext {
             ShapeGeometry::Box { corners_e_m, R_ce } => {
                 let x3g = self.guarded_x3(x3.abs());
                 let p = Vector3::new(x1, x2, 1.0) / x3g;
-                // The bounding box in the real camera's normalised image.
-                let (mut umin, mut umax, mut vmin, mut vmax) = (f64::MAX, f64::MIN, f64::MAX, f64::MIN);
-                for c in corners_e_m.iter() {
-                    let q = R_ce * (p + c);
-                    let z = q.z.max(MIN_CORNER_DEPTH_M);
-                    let (u, v) = (q.x / z, q.y / z);
-                    umin = umin.min(u);
-                    umax = umax.max(u);
-                    vmin = vmin.min(v);
-                    vmax = vmax.max(v);
-                }
+                let [umin, umax, vmin, vmax] = real_camera_bounds(&p, &corners_e_m, &R_ce);
                 // Mapped into `e` like a measured box: centre through the rotation, area by
                 // the homography's Jacobian 1/q3³ (geometry::rotate_feature).
                 let q = R_ce.transpose() * Vector3::new(0.5 * (umin + umax), 0.5 * (vmin + vmax), 1.0);
@@ -366,11 +356,38 @@ impl MeasurementContext {
         }
     }
 
+    /// `ln(width/height)` of the box the real camera sees for the box model (`None` for
+    /// the flat model or a degenerate projection): what a detector's box's shape is
+    /// compared with to measure the heading.
+    pub fn box_aspect_ln(&self, x: &StateVector) -> Option<f64> {
+        let ShapeGeometry::Box { corners_e_m, R_ce } = self.shape else { return None };
+        let p = Vector3::new(x[X1], x[X2], 1.0) / self.guarded_x3(x[X3].abs());
+        let [umin, umax, vmin, vmax] = real_camera_bounds(&p, &corners_e_m, &R_ce);
+        let (w, h) = (self.fx * (umax - umin), self.fy * (vmax - vmin));
+        (w > 0.0 && h > 0.0).then(|| (w / h).ln())
+    }
+
     /// Camera position `r_c = r_q − R_ne [x1, x2, 1] / x3` (NED, m).
     pub fn camera_position(&self, x: &StateVector) -> Vector3<f64> {
         let p = Vector3::new(x[X1], x[X2], 1.0) / self.guarded_x3(x[X3]);
         Vector3::new(x[POS], x[POS + 1], x[POS + 2]) - self.R_ne * p
     }
+}
+
+/// The bounding box `[u_min, u_max, v_min, v_max]` (real camera, normalised) of the box
+/// model's corners `corners_e_m` about the centre `p_e_m` (both `e` axes, m).
+fn real_camera_bounds(p_e_m: &Vector3<f64>, corners_e_m: &[Vector3<f64>; 8], R_ce: &Matrix3<f64>) -> [f64; 4] {
+    let (mut umin, mut umax, mut vmin, mut vmax) = (f64::MAX, f64::MIN, f64::MAX, f64::MIN);
+    for c in corners_e_m.iter() {
+        let q = R_ce * (p_e_m + c);
+        let z = q.z.max(MIN_CORNER_DEPTH_M);
+        let (u, v) = (q.x / z, q.y / z);
+        umin = umin.min(u);
+        umax = umax.max(u);
+        vmin = vmin.min(v);
+        vmax = vmax.max(v);
+    }
+    [umin, umax, vmin, vmax]
 }
 
 /// The full measurement `[u, v, a, r_c]`.
@@ -403,6 +420,10 @@ pub struct BoxMeasurement {
     pub r_diag: Vector3<f64>,
     /// The area (px²) in the estimator frame, whatever channel is measured.
     pub area_px2: f64,
+    /// `ln(width/height)` of the box as the real camera's detector reported it, and its
+    /// variance, if the box is clear of the image's edges (a clipped box's shape is the
+    /// image's): the box model's heading is measured from it (`tracker`, aspect heading).
+    pub aspect_ln: Option<(f64, f64)>,
 }
 
 /// Largest roll (rad) at which a box is de-rolled: beyond it the inversion below becomes
@@ -509,7 +530,7 @@ mod tests {
         x[X2] = -0.05;
         x[X3] = 0.2;
         let b = ctx.box_rows(&x);
-        let m = BoxMeasurement { z: b, r_diag: Vector3::repeat(1.0), area_px2: b.z };
+        let m = BoxMeasurement { z: b, r_diag: Vector3::repeat(1.0), area_px2: b.z, aspect_ln: None };
         let f = initial_features(&ctx, &m, 6.9);
         assert!((f - Vector3::new(0.1, -0.05, 0.2)).norm() < 1e-12);
     }
@@ -525,7 +546,7 @@ mod tests {
         x[X2] = 0.12;
         x[X3] = 1.0 / 9.0;
         let b = ctx.box_rows(&x);
-        let m = BoxMeasurement { z: b, r_diag: Vector3::repeat(1.0), area_px2: b.z * b.z };
+        let m = BoxMeasurement { z: b, r_diag: Vector3::repeat(1.0), area_px2: b.z * b.z, aspect_ln: None };
         let f = initial_features(&ctx, &m, target.side_area_m2());
         assert!((f - Vector3::new(0.08, 0.12, 1.0 / 9.0)).norm() < 1e-6, "{f}");
     }

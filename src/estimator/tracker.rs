@@ -564,8 +564,22 @@ impl TargetEstimator {
             z: Vector3::new(u, v, z3),
             r_diag: Vector3::new(self.cfg.r_diag[0] * centre_scale, self.cfg.r_diag[1] * centre_scale, r3),
             area_px2: g.area_px2,
+            aspect_ln: self.measured_aspect(b, edge_var_px2),
         };
         (m.z.iter().chain(m.r_diag.iter()).all(|v| v.is_finite()) && r3 > 0.0).then_some(m)
+    }
+
+    /// `ln(w/h)` of a detector's box and its variance (each edge independent with variance
+    /// `edge_var_px2`), unless the box touches the image's edge (then its shape is the
+    /// image's) or is a few pixels across.
+    fn measured_aspect(&self, b: &BoxPx, edge_var_px2: f64) -> Option<(f64, f64)> {
+        let k = &self.intrinsics;
+        let clear = b.x0 > ASPECT_EDGE_MARGIN_PX
+            && b.y0 > ASPECT_EDGE_MARGIN_PX
+            && b.x1 < k.width_px as f64 - ASPECT_EDGE_MARGIN_PX
+            && b.y1 < k.height_px as f64 - ASPECT_EDGE_MARGIN_PX;
+        let (w, h) = (b.width_px(), b.height_px());
+        (clear && w > ASPECT_MIN_SIZE_PX && h > ASPECT_MIN_SIZE_PX).then(|| ((w / h).ln(), 2.0 * edge_var_px2 * (1.0 / (w * w) + 1.0 / (h * h))))
     }
 
     fn context(&self, pose: &Pose, heading_rad: f64) -> MeasurementContext {
@@ -720,7 +734,7 @@ impl TargetEstimator {
             t_last_box_s: if fused_box { pose.t_s } else { track.t_last_box_s },
             q_diag: q.q_diag,
         };
-        self.update_heading(&mut next);
+        self.update_heading(&mut next, if fused_box { meas } else { None }, dt);
         let nu_rc = r_c - Vector3::new(mp.z[3], mp.z[4], mp.z[5]);
         Ok(Advance {
             track: next,
@@ -910,8 +924,83 @@ impl TargetEstimator {
     ///   velocity is noise around zero, whose direction says nothing.
     /// Before the target has moved, its long side faces the camera. A box turned by π is the
     /// same box, so a reversing target needs nothing special.
-    fn update_heading(&self, t: &mut Track) {
+    /// The box model's heading as a belief of its own (mean and variance, modulo π: a box is
+    /// the same turned by π), updated on a grid (docs/estimator.md, "The box model's
+    /// heading"): it drifts as a random walk of `heading_rate_std_dps`; a fused box's shape
+    /// (`ln w/h` against the box model's at each heading of the grid, at the state just
+    /// fused) and, when the velocity's direction is known to `heading_velocity_std_deg`, the
+    /// velocity's direction are measurements of it. The shape is what the box model needs
+    /// the heading for, and it does not depend on the range, so unlike a chord of travel it
+    /// does not carry the range's error into the heading; where the shape barely changes
+    /// with the heading (a side seen square-on), neither does the box model's prediction.
+    fn update_heading_bayes(&self, t: &mut Track, fused: Option<&BoxMeasurement>, dt_s: f64) {
         let tc = &self.cfg.target;
+        let floor = tc.heading_std_deg.to_radians();
+        let mut var = t.heading_std_rad.powi(2) + tc.heading_rate_std_dps.to_radians().powi(2) * dt_s.max(0.0);
+        let mut mean = t.heading_rad;
+        let x = &t.belief.x;
+        let v = Vector3::new(x[VEL], x[VEL + 1], 0.0);
+        let speed = v.norm();
+        let sigma_v = horizontal_velocity_std(&t.belief.P);
+        let ray = Vector3::new(x[POS], x[POS + 1], x[POS + 2]) - t.pose.kin.r_c_ned_m;
+        let los_rad = ray.y.atan2(ray.x);
+        let moving = speed >= tc.heading_min_speed_mps;
+        if moving {
+            // A box turned by δ either way from the line of sight has the same shape, so
+            // the shape cannot tell the two apart, but the centre of its box can (the nearer
+            // end looks bigger): the side is the velocity's, which a car drives along.
+            let heading_v = v.y.atan2(v.x);
+            let mirrored = 2.0 * los_rad - mean;
+            // Only on a clear verdict: the mirror nearer the velocity's direction by twice
+            // that direction's uncertainty (a standing or braking car's velocity points anywhere).
+            let sigma_dir = (sigma_v / speed).hypot(floor);
+            if wrap_half_turn(mirrored - heading_v).abs() + 2.0 * sigma_dir < wrap_half_turn(mean - heading_v).abs() {
+                mean = mirrored;
+            }
+            // The velocity's direction, weighted by how well it is known.
+            let k = var / (var + sigma_dir * sigma_dir);
+            mean += k * wrap_half_turn(heading_v - mean);
+            var *= 1.0 - k;
+            t.heading_from_velocity = true;
+        }
+        if let Some((a_meas, a_var)) = fused.and_then(|m| m.aspect_ln) {
+            let a_var = a_var + floor.powi(2);
+            let sign = if wrap_half_turn(mean - los_rad) >= 0.0 { 1.0 } else { -1.0 };
+            // total(δ) = (a − a(ψ))²/σ_a² + wrap(ψ − mean)²/var, ψ = los + sign·δ on the grid.
+            let mut totals = [f64::INFINITY; ASPECT_GRID_N];
+            for (k, total) in totals.iter_mut().enumerate() {
+                let psi = los_rad + sign * k as f64 * ASPECT_GRID_STEP_RAD;
+                if let Some(a) = self.context(&t.pose, psi).box_aspect_ln(x) {
+                    *total = (a_meas - a).powi(2) / a_var + wrap_half_turn(psi - mean).powi(2) / var;
+                }
+            }
+            let k = (0..ASPECT_GRID_N).fold(0, |best, k| if totals[k] < totals[best] { k } else { best });
+            if totals[k].is_finite() && k > 0 && k + 1 < ASPECT_GRID_N {
+                let (tm, t0, tp) = (totals[k - 1], totals[k], totals[k + 1]);
+                let second = tp - 2.0 * t0 + tm;
+                if second.is_finite() && second > 0.0 {
+                    // The parabola's vertex and its curvature (total = (ψ − ψ̂)²/var + c).
+                    let offset = (0.5 * (tm - tp) / second).clamp(-1.0, 1.0);
+                    mean = los_rad + sign * (k as f64 + offset) * ASPECT_GRID_STEP_RAD;
+                    var = var.min(2.0 * ASPECT_GRID_STEP_RAD.powi(2) / second);
+                    t.heading_from_velocity = true;
+                }
+            }
+        }
+        if !t.heading_from_velocity {
+            mean = facing_heading(&ray);
+            var = tc.heading_std_unknown_deg.to_radians().powi(2);
+        }
+        t.heading_rad = wrap_half_turn(mean);
+        t.heading_std_rad = var.sqrt().max(floor);
+    }
+
+    fn update_heading(&self, t: &mut Track, fused: Option<&BoxMeasurement>, dt_s: f64) {
+        let tc = &self.cfg.target;
+        if tc.heading_from_aspect && tc.shape == Shape::Box {
+            self.update_heading_bayes(t, fused, dt_s);
+            return;
+        }
         let x = &t.belief.x;
         let r = Vector3::new(x[POS], x[POS + 1], 0.0);
         let v = Vector3::new(x[VEL], x[VEL + 1], 0.0);
@@ -941,6 +1030,24 @@ impl TargetEstimator {
             t.heading_std_rad = tc.heading_std_unknown_deg.to_radians();
         }
     }
+}
+
+/// Grid of the box model's heading relative to the line of sight searched for the one that
+/// explains a box's shape (rad): 0 to 90° in 3° steps on the side of the line of sight the
+/// heading is on (a box looks the same turned either way by the same angle), refined by a
+/// parabola through the best three (6° steps: 89 envelope cells against 96).
+const ASPECT_GRID_STEP_RAD: f64 = 3.0 * std::f64::consts::PI / 180.0;
+const ASPECT_GRID_N: usize = 31;
+/// A box this close to the image's edge (px) may be clipped: its shape says nothing.
+const ASPECT_EDGE_MARGIN_PX: f64 = 1.0;
+/// A box smaller than this (px) has no shape worth measuring.
+const ASPECT_MIN_SIZE_PX: f64 = 6.0;
+
+/// `x` wrapped into `(−π/2, π/2]`: a box is the same turned by π.
+fn wrap_half_turn(x: f64) -> f64 {
+    let h = std::f64::consts::FRAC_PI_2;
+    let y = (x + h).rem_euclid(std::f64::consts::PI) - h;
+    if y <= -h { y + std::f64::consts::PI } else { y }
 }
 
 /// The larger standard deviation of the horizontal (north, east) velocity (m/s).
@@ -999,6 +1106,40 @@ mod tests {
             est.step(x.t_s, &x.vehicle, x.bbox.as_ref()).unwrap();
         }
         (est, s)
+    }
+
+    #[test]
+    fn a_half_turn_wraps_into_its_half_open_interval() {
+        use std::f64::consts::{FRAC_PI_2, PI};
+        for (x, want) in [(0.0, 0.0), (FRAC_PI_2, FRAC_PI_2), (-FRAC_PI_2, FRAC_PI_2), (PI, 0.0), (0.75 * PI, -0.25 * PI), (-2.6 * PI, 0.4 * PI)] {
+            let y = wrap_half_turn(x);
+            assert!((y - want).abs() < 1e-12, "{x}: {y} (want {want})");
+            assert!(y > -FRAC_PI_2 && y <= FRAC_PI_2);
+        }
+    }
+
+    /// The box model's heading thrown 50° off mid-stream comes back from the boxes' shape
+    /// and the velocity within a second (the synthetic stream's box target, 1 px noise),
+    /// on the right side of the line of sight.
+    #[test]
+    fn a_wrong_heading_is_pulled_back_by_the_box_shape_within_a_second() {
+        let k = Intrinsics::default();
+        let target = EstimatorConfig::default().target;
+        let cfg = SyntheticConfig { steps: 900, dropout_prob: 0.0, target, ..SyntheticConfig::default() };
+        let s = stream(&cfg, &k, &CameraMount::default());
+        let mut est = TargetEstimator::new(EstimatorConfig::default(), k, CameraMount::default()).unwrap();
+        let off = |est: &TargetEstimator, x: &Sample| wrap_half_turn(est.heading_rad().unwrap() - x.target_heading_rad).abs().to_degrees();
+        let thrown_at = 600;
+        for (i, x) in s.iter().enumerate() {
+            est.step(x.t_s, &x.vehicle, x.bbox.as_ref()).unwrap();
+            if i == thrown_at - 1 {
+                assert!(off(&est, x) < 5.0, "before: {:.1}° off", off(&est, x));
+                est.track.as_mut().unwrap().heading_rad += 50f64.to_radians();
+            }
+            if i >= thrown_at + 50 {
+                assert!(off(&est, x) < 5.0, "{:.2} s after: {:.1}° off", (i - thrown_at) as f64 * cfg.dt_s, off(&est, x));
+            }
+        }
     }
 
     fn finite(est: &TargetEstimator) -> bool {
