@@ -966,9 +966,15 @@ impl TargetEstimator {
         if let Some((a_meas, a_var)) = fused.and_then(|m| m.aspect_ln) {
             let a_var = a_var + floor.powi(2);
             let sign = if wrap_half_turn(mean - los_rad) >= 0.0 { 1.0 } else { -1.0 };
-            // total(δ) = (a − a(ψ))²/σ_a² + wrap(ψ − mean)²/var, ψ = los + sign·δ on the grid.
+            // total(δ) = (a − a(ψ))²/σ_a² + wrap(ψ − mean)²/var, ψ = los + sign·δ on the grid,
+            // within ASPECT_WINDOW_SIGMAS of the prior (beyond, the prior term alone is more
+            // than their square: such a heading cannot be the best).
             let mut totals = [f64::INFINITY; ASPECT_GRID_N];
-            for (k, total) in totals.iter_mut().enumerate() {
+            let k_mean = wrap_half_turn(mean - los_rad).abs() / ASPECT_GRID_STEP_RAD;
+            let half_width = ASPECT_WINDOW_SIGMAS * var.sqrt() / ASPECT_GRID_STEP_RAD + 2.0;
+            let k_lo = (k_mean - half_width).floor().max(0.0) as usize;
+            let k_hi = ((k_mean + half_width).ceil() as usize).min(ASPECT_GRID_N - 1);
+            for (k, total) in totals.iter_mut().enumerate().take(k_hi + 1).skip(k_lo) {
                 let psi = los_rad + sign * k as f64 * ASPECT_GRID_STEP_RAD;
                 if let Some(a) = self.context(&t.pose, psi).box_aspect_ln(x) {
                     *total = (a_meas - a).powi(2) / a_var + wrap_half_turn(psi - mean).powi(2) / var;
@@ -1038,6 +1044,9 @@ impl TargetEstimator {
 /// parabola through the best three (6° steps: 89 envelope cells against 96).
 const ASPECT_GRID_STEP_RAD: f64 = 3.0 * std::f64::consts::PI / 180.0;
 const ASPECT_GRID_N: usize = 31;
+/// The heading grid is searched this many prior standard deviations either side of the
+/// prior's mean.
+const ASPECT_WINDOW_SIGMAS: f64 = 5.0;
 /// A box this close to the image's edge (px) may be clipped: its shape says nothing.
 const ASPECT_EDGE_MARGIN_PX: f64 = 1.0;
 /// A box smaller than this (px) has no shape worth measuring.
