@@ -797,7 +797,10 @@ mod tests {
         assert_eq!(w.poll_health(), Some(TlogNotice::Degraded { dropped: s.dropped }));
         assert_eq!(w.poll_health(), None, "still behind: said once");
         // WHEN the disk comes back, THEN everything kept is written, whole, and it is said
+        // (The flush waits for the writer to hand the buffers back: a record written before
+        // that could still find no buffer free and be dropped, as it once did under load.)
         disk.release();
+        w.flush().unwrap();
         w.write_record(N, 1, &heartbeat()).unwrap();
         w.flush().unwrap();
         assert_eq!(w.poll_health(), Some(TlogNotice::Resumed { dropped: s.dropped, lost: 0 }));
