@@ -129,8 +129,8 @@ fn under_tilt_derolling_fixes_the_flat_model_and_the_box_model_needs_none() {
 /// after 20 s, with the box model's heading from the box's shape (the default) and from
 /// the chord of travel. Seen from above, the range error of the area channel lies along
 /// the ground, so a 1.5-m chord of travel turned the box model by 50–70°, the model then
-/// predicted a car seen end-on, and range was 10–20 % out (docs/estimator.md, "The box
-/// model's heading").
+/// predicted a car seen end-on, and range was 10–20 % out (docs/estimator.md, "Tracking
+/// with no tuning").
 fn tilted_camera_error_pct(heading_from_aspect: bool) -> f64 {
     use boxtrack::estimator::synthetic::{project_box, Rng};
     use boxtrack::geometry::VehicleState;

@@ -925,8 +925,8 @@ impl TargetEstimator {
     /// Before the target has moved, its long side faces the camera. A box turned by π is the
     /// same box, so a reversing target needs nothing special.
     /// The box model's heading as a belief of its own (mean and variance, modulo π: a box is
-    /// the same turned by π), updated on a grid (docs/estimator.md, "The box model's
-    /// heading"): it drifts as a random walk of `heading_rate_std_dps`; a fused box's shape
+    /// the same turned by π), updated on a grid (docs/estimator.md, "Tracking with
+    /// no tuning"): it drifts as a random walk of `heading_rate_std_dps`; a fused box's shape
     /// (`ln w/h` against the box model's at each heading of the grid, at the state just
     /// fused) and, when the velocity's direction is known to `heading_velocity_std_deg`, the
     /// velocity's direction are measurements of it. The shape is what the box model needs
