@@ -162,7 +162,7 @@ struct Track {
     pose: Pose,
     /// NED yaw of the target's length axis (box model).
     heading_rad: f64,
-    /// Whether the heading has come from the target's travel yet.
+    /// Whether the heading has been measured yet (from travel, the velocity or a box's shape).
     heading_from_velocity: bool,
     /// Horizontal NED position the next heading is measured from (box model).
     heading_anchor: Vector3<f64>,
