@@ -79,6 +79,13 @@ class Tlog:
     detections: List[float] = field(default_factory=list)  # DET_TIME capture times
     boxes: List[float] = field(default_factory=list)  # DET_TIME capture times with a selected box
     empty_frames: List[float] = field(default_factory=list)  # DET_TIME capture times of frames with no box
+    # DET_TIME capture times of frames with boxes of which none was offered to the estimator
+    # (the selection gate left them all out, or the frame had no pose)
+    unselected_frames: List[float] = field(default_factory=list)
+    # (record t, code) of each TGT_FUSE: 0 predicted, 1 fused, 2 NIS-rejected, 3 initialised,
+    # 4 reset, 5 step failed (docs/tlog.md)
+    fusion: List[Tuple[float, int]] = field(default_factory=list)
+    resets: List[float] = field(default_factory=list)  # TGT_RESET times (the runtime dropped the filter)
     statustexts: List[Tuple[float, str]] = field(default_factory=list)  # sent by boxtrack
     velocity_setpoints: List[Tuple[float, Tuple[float, float, float, float]]] = field(default_factory=list)
     attitude_setpoints: List[Tuple[float, Tuple[float, float, float, float]]] = field(default_factory=list)
@@ -165,6 +172,12 @@ def read_tlog(path) -> Tlog:
                     out.boxes.append(m.time_usec * 1e-6)
                 elif m.x == 0:
                     out.empty_frames.append(m.time_usec * 1e-6)
+                else:
+                    out.unselected_frames.append(m.time_usec * 1e-6)
+            elif name == "TGT_RESET":
+                out.resets.append(m.time_usec * 1e-6)
+        elif kind == "NAMED_VALUE_INT" and ours and _name(m) == "TGT_FUSE":
+            out.fusion.append((t, m.value))
         elif kind == "STATUSTEXT" and ours:
             out.statustexts.append((t, _text(m)))
         elif kind == "SET_POSITION_TARGET_LOCAL_NED" and ours:
@@ -340,6 +353,48 @@ def _round(x, n=3):
     return None if x is None or (isinstance(x, float) and math.isnan(x)) else round(x, n)
 
 
+def position_error_pct(p_est, truth, rc) -> float:
+    """``pos_err_pct``'s definition: 100 |r_est - r| / |r_c - r| (estimate, truth, camera)."""
+    return 100.0 * math.dist(p_est, truth) / max(math.dist(truth, rc), 1e-9)
+
+
+@dataclass
+class FrameError:
+    """One fake-detector frame scored as ``score`` scores it (every frame, settled or not)."""
+    t_unix_s: float  # capture time
+    t_s: float  # scenario time
+    outcome: str
+    pos_err_pct: Optional[float]  # None: no estimate (none yet, or older than MAX_ESTIMATE_AGE_S)
+    range_m: Optional[float]  # camera–target distance; None without vehicle truth
+    off_axis_m: Optional[float]  # the target centre's horizontal distance from the camera's axis (+ right)
+
+
+def frame_errors(tlog: Tlog, target_rows: List[dict], meta: dict, vehicle: VehicleTruth) -> List[FrameError]:
+    """Per frame: the position error of the target estimate in % of range (``pos_err_pct``'s
+    definition: the newest estimate at or before the frame, moved on by its velocity), the
+    range, and how far the target is off the camera's axis (horizontally, in the vehicle's
+    yaw: the pixel error an operator sees, in metres). Frames without vehicle truth have
+    None in all three."""
+    lever = meta.get("lever_b_m", [0.0, 0.0, 0.0])
+    times = [e[0] for e in tlog.estimates]
+    out = []
+    for r in target_rows:
+        t = float(r["t_unix_s"])
+        truth = (float(r["n_m"]), float(r["e_m"]), float(r["d_m"]))
+        v = vehicle.at(t)
+        err = rng = off = None
+        if v is not None:
+            rc = camera_position(v, lever)
+            rng = math.dist(truth, rc)
+            dn, de = truth[0] - rc[0], truth[1] - rc[1]
+            off = -math.sin(v["yaw_rad"]) * dn + math.cos(v["yaw_rad"]) * de
+            est = estimate_at(tlog.estimates, times, t)
+            if est is not None:
+                err = position_error_pct(est[0], truth, rc)
+        out.append(FrameError(t, float(r["t_s"]), r["outcome"], err, rng, off))
+    return out
+
+
 def score(tlog: Tlog, target_rows: List[dict], meta: dict, vehicle: VehicleTruth) -> dict:
     settle = float(meta.get("settle_s", 5.0))
     d_des = float(meta.get("d_des_m", math.nan))
@@ -368,8 +423,7 @@ def score(tlog: Tlog, target_rows: List[dict], meta: dict, vehicle: VehicleTruth
             no_estimate += 1
             continue
         p, ve = est
-        rng = math.dist(truth, rc)
-        pos_err.append(100.0 * math.dist(p, truth) / max(rng, 1e-9))
+        pos_err.append(position_error_pct(p, truth, rc))
         vel_err2.append((ve[0] - vt[0]) ** 2 + (ve[1] - vt[1]) ** 2)
     pct = (lambda n: 100.0 * n / counted) if counted else (lambda n: math.nan)
     first = float(target_rows[0]["t_unix_s"]) if target_rows else None
