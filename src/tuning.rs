@@ -37,6 +37,7 @@ pub const TUNING_KEYS: &[&str] = &[
     "estimator.vertical_accel_rel",
     "estimator.adaptive_q",
     "estimator.adaptive_r",
+    "estimator.manoeuvre",
     "estimator.sigma",
     // Gating, re-initialisation, coasting.
     "estimator.reinit_after_rejected",

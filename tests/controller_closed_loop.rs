@@ -64,6 +64,7 @@ fn true_estimate(t_s: f64, r_c: &Vector3<f64>, yaw_rad: f64, r_q: &Vector3<f64>,
         velocity_confident: true,
         range_m: p_e.norm(),
         q_diag: StateVector::zeros(),
+        p_manoeuvre: None,
     }
 }
 

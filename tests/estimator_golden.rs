@@ -248,9 +248,15 @@ fn golden_scene() -> SyntheticConfig {
 /// The one configuration boxtrack flies (`EstimatorConfig::default()`, what every scenario and
 /// shipped config runs and `boxtrack envelope` measures): the box model, edge-noise area R,
 /// 2 px² centre variances, no camera-position fusion while coasting.
+///
+/// Without its second model (`[estimator.manoeuvre]`): the oracle replays one filter. The
+/// IMM's own arithmetic (mixing, likelihoods, combination) is tested in `estimator::imm`,
+/// and each of its two filters is this one (the manoeuvre model only scales Q's
+/// acceleration).
 #[test]
 fn the_default_filter_matches_its_filterpy_oracle() {
-    let cfg = EstimatorConfig::default();
+    let mut cfg = EstimatorConfig::default();
+    cfg.manoeuvre.enabled = false;
     assert_eq!((cfg.target.shape, cfg.r_area, cfg.coast_fuse_rc), (Shape::Box, AreaNoise::EdgeNoise, false), "the oracle's scene is the box model's");
     let scene = SyntheticConfig { edge_noise_px: cfg.edge_noise_px, target: cfg.target, ..golden_scene() };
     compare_default(cfg, scene, "default");
@@ -265,5 +271,6 @@ fn the_flat_variant_matches_its_filterpy_oracle() {
     let mut cfg = EstimatorConfig { r_area: AreaNoise::Fixed, coast_fuse_rc: true, ..EstimatorConfig::default() };
     cfg.r_diag = [20.0, 20.0, 500.0, 1e-4, 1e-4, 1e-4];
     cfg.target.shape = Shape::Flat;
+    cfg.manoeuvre.enabled = false;
     compare_default(cfg, golden_scene(), "flat");
 }

@@ -3,6 +3,8 @@
 //! roll/pitch/yaw wobble, 1 px edge noise, 5% dropouts). The filter must converge — position
 //! error small after a few seconds — in both frames, both shapes and both area channels.
 
+#![allow(non_snake_case)] // frames in names: R_nc
+
 use boxtrack::camera::Intrinsics;
 use boxtrack::estimator::config::{AreaMeasurement, Shape, TargetConfig};
 use boxtrack::estimator::synthetic::{stream, Sample, SyntheticConfig};

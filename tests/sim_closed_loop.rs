@@ -128,3 +128,22 @@ fn paper_filter_is_consistent() {
         assert!(m.nis_out_pct < 10.0 && m.pos_err_pct_mean < 2.0 && m.vel_rmse < 0.15, "{m:?}");
     }
 }
+
+/// The manoeuvre model (`estimator::imm`, issue 9): on `brake`, while the car cruises at a
+/// steady 4 m/s (12–17 s) the quiet model explains the boxes, and within a second of the
+/// 3 m/s² brake that starts at 17 s the manoeuvre model takes over. Measured (seed 1): mean
+/// 0.05 while cruising, 0.92 at 0.36 s into the brake. Without the IMM there is no
+/// probability at all; with the manoeuvre model no noisier than the quiet one, both explain
+/// the boxes alike and the probability stays at its stationary 1/3.
+#[test]
+fn the_manoeuvre_model_takes_over_within_a_second_of_a_hard_brake() {
+    let out = sim(&scenario("brake", 20.0), Variant::default());
+    let p = |from: f64, to: f64| -> Vec<f64> { out.samples.iter().filter(|s| s.t_s >= from && s.t_s < to).filter_map(|s| s.p_manoeuvre).collect() };
+    let cruising = p(12.0, 17.0);
+    assert!(cruising.len() > 200, "the IMM must run while tracking ({} samples)", cruising.len());
+    let mean = cruising.iter().sum::<f64>() / cruising.len() as f64;
+    assert!(mean < 0.2, "cruising: mean manoeuvre probability {mean}");
+    let braking = p(17.0, 18.0);
+    let first_high = out.samples.iter().find(|s| s.t_s >= 17.0 && s.p_manoeuvre.is_some_and(|p| p > 0.8)).map(|s| s.t_s - 17.0);
+    assert!(first_high.is_some_and(|dt| dt <= 1.0), "braking: the manoeuvre model must exceed 0.8 within 1 s (first at {first_high:?} s; max in the first second {:?})", braking.iter().copied().fold(f64::NAN, f64::max));
+}

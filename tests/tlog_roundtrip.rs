@@ -57,6 +57,7 @@ fn estimate() -> Estimate {
         velocity_confident: false,
         range_m: 10.2,
         q_diag: StateVector::zeros(),
+        p_manoeuvre: None,
     }
 }
 

@@ -448,6 +448,7 @@ mod tests {
             velocity_confident: confident,
             range_m: p_e.norm(),
             q_diag: crate::estimator::StateVector::zeros(),
+            p_manoeuvre: None,
         }
     }
 

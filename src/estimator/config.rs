@@ -21,6 +21,35 @@ use crate::geometry::Frame;
 pub use super::adaptive_r::AdaptiveRConfig;
 pub use super::size::SizeConfig;
 
+/// `[estimator.manoeuvre]`: the interacting multiple model (`imm.rs`) over the paper's
+/// constant velocity, quiet and manoeuvring.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ManoeuvreConfig {
+    pub enabled: bool,
+    /// Mean time the target keeps to each model (s): `[quiet, manoeuvring]`.
+    pub sojourn_s: [f64; 2],
+    /// The manoeuvre model's white acceleration relative to the quiet model's (the
+    /// adaptive Q's, which both share): its spectral density, so `√accel_scale` times the
+    /// acceleration.
+    pub accel_scale: f64,
+}
+
+impl Default for ManoeuvreConfig {
+    fn default() -> Self {
+        Self { enabled: true, sojourn_s: [8.0, 4.0], accel_scale: 4.0 }
+    }
+}
+
+impl Validate for ManoeuvreConfig {
+    fn check(&self, key: &str, errors: &mut ConfigErrors) {
+        for (i, s) in self.sojourn_s.iter().enumerate() {
+            errors.check(ConfigError::in_range(key, &format!("sojourn_s[{i}]"), *s, 0.01, 1e6));
+        }
+        errors.check(ConfigError::in_range(key, "accel_scale", self.accel_scale, 1.0, 1e4));
+    }
+}
+
 /// Which area channel the filter measures.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
 #[serde(rename_all = "lowercase")]
@@ -338,6 +367,8 @@ pub struct EstimatorConfig {
     /// The target's size scaled online from the ground it stands on (`size.rs`; box model
     /// only, and only once a home position gives the ground).
     pub size: SizeConfig,
+    /// Manoeuvres: the constant-velocity model quiet and manoeuvring, mixed (`imm.rs`).
+    pub manoeuvre: ManoeuvreConfig,
     /// NIS gate on the three box rows (χ², 3 dof); 11.345 is the 99% quantile. A box above it
     /// is rejected and only the camera position is fused.
     pub nis_gate_box: f64,
@@ -423,6 +454,7 @@ impl Default for EstimatorConfig {
             adaptive_r: AdaptiveRConfig::default(),
             target: TargetConfig::default(),
             size: SizeConfig::default(),
+            manoeuvre: ManoeuvreConfig::default(),
             nis_gate_box: 11.345,
             nis_inflate_max: 100.0,
             max_dt_s: 0.5,
@@ -455,6 +487,7 @@ impl EstimatorConfig {
         c.adaptive_r.enabled = false;
         c.nis_inflate_max = c.nis_gate_box;
         c.size.enabled = false;
+        c.manoeuvre.enabled = false;
         c
     }
 }
@@ -476,6 +509,7 @@ impl Validate for EstimatorConfig {
         self.adaptive_r.check(&ConfigError::key(key, "adaptive_r"), errors);
         self.target.check(&ConfigError::key(key, "target"), errors);
         self.size.check(&ConfigError::key(key, "size"), errors);
+        self.manoeuvre.check(&ConfigError::key(key, "manoeuvre"), errors);
         errors.check(ConfigError::positive(key, "nis_gate_box", self.nis_gate_box));
         errors.check(ConfigError::positive(key, "nis_inflate_max", self.nis_inflate_max));
         errors.check(ConfigError::positive(key, "max_dt_s", self.max_dt_s));

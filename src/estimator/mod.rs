@@ -7,7 +7,8 @@
 //! Layout: `ukf` (generic, statically sized UKF), `target` (the paper's process and
 //! measurement models), `adaptive_q` (the windowed Q estimate), `adaptive_r` (the detector's
 //! edge noise from the boxes' second differences), `size` (the target's size from the ground
-//! it stands on), `config` (serde + validation),
+//! it stands on), `imm` (the manoeuvre models' probabilities and mixing), `config` (serde +
+//! validation),
 //! `tracker` (`TargetEstimator`: time, frames, fusion decisions, resets, counters),
 //! `synthetic` (a deterministic stream of the paper's geometry for tests and benches).
 //!
@@ -36,6 +37,7 @@
 pub mod adaptive_q;
 pub mod adaptive_r;
 pub mod config;
+pub mod imm;
 pub mod size;
 pub mod synthetic;
 pub mod target;
@@ -95,4 +97,6 @@ pub struct Estimate {
     /// Diagonal of the process noise in use this step, per `q_reference_dt_s` step (the
     /// applied Q is this × dt / q_reference_dt_s).
     pub q_diag: StateVector,
+    /// The manoeuvre model's probability (`imm.rs`; `None` without `[estimator.manoeuvre]`).
+    pub p_manoeuvre: Option<f64>,
 }

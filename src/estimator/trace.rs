@@ -59,6 +59,9 @@ pub fn record(
     if cfg.target.shape != Shape::Flat {
         return Err(TraceError::NotFlat);
     }
+    if cfg.manoeuvre.enabled {
+        return Err(TraceError::Unreplayable { step: 0, what: "the manoeuvre models: trace v1 replays one filter".into() });
+    }
     let mut est = TargetEstimator::new(*cfg, *intrinsics, *mount)
         .map_err(|e| TraceError::Unreplayable { step: 0, what: e.to_string() })?;
     let k = intrinsics;
@@ -147,6 +150,9 @@ pub fn record_replay(
     let unreplayable = |step: usize, what: &str| TraceError::Unreplayable { step, what: what.to_owned() };
     if cfg.adaptive_q.enabled && cfg.adaptive_q.method == QMethod::Paper {
         return Err(unreplayable(0, "the paper's adaptive Q: trace v1 (`record`) replays it"));
+    }
+    if cfg.manoeuvre.enabled {
+        return Err(unreplayable(0, "the manoeuvre models (`[estimator.manoeuvre]`, `imm.rs`): trace v2 replays one filter"));
     }
     let mut est = TargetEstimator::new(*cfg, *intrinsics, *mount).map_err(|e| unreplayable(0, &e.to_string()))?;
     let k = intrinsics;

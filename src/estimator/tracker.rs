@@ -12,6 +12,7 @@ use serde::Serialize;
 use super::adaptive_q::AdaptiveQ;
 use super::adaptive_r::EdgeNoise;
 use super::config::TargetConfig;
+use super::imm::{self, Probabilities, CV, MANOEUVRE, N_MODELS};
 use super::size::{GroundView, SizeScale};
 use super::config::{AreaMeasurement, AreaNoise, EstimatorConfig, ProcessNoise, QMethod, RateSource, Shape};
 use super::idx::{POS, VEL, X1, X2, X3};
@@ -173,6 +174,35 @@ struct Track {
     q_diag: StateVector,
     /// Consecutive boxes outside the NIS gate.
     rejected_in_row: u32,
+    /// The manoeuvre models' beliefs (`belief` is their mixture), with `[estimator.manoeuvre]`.
+    models: Option<Models>,
+}
+
+/// The interacting multiple model's part of a track (`imm.rs`).
+#[derive(Debug, Clone, Copy)]
+struct Models {
+    beliefs: [Belief<N_X>; N_MODELS],
+    mu: Probabilities,
+}
+
+impl Models {
+    fn start(belief: Belief<N_X>, mu: Probabilities) -> Self {
+        Self { beliefs: [belief; N_MODELS], mu }
+    }
+}
+
+/// One step's prediction by every model in use (one without the IMM), and their mixture.
+struct BankPrediction {
+    /// Models in use: 1 (the paper's) or `N_MODELS`.
+    n: usize,
+    preds: [Prediction<N_X>; N_MODELS],
+    mps: [MeasurementPrediction<N_X, Z_ROWS>; N_MODELS],
+    /// The models' predicted probabilities (`[1, 0]` with one model).
+    c: Probabilities,
+    motion: CameraMotion,
+    /// The mixture's predicted state and measurement: model 0's with one model.
+    x_pred: StateVector,
+    mp: MeasurementPrediction<N_X, Z_ROWS>,
 }
 
 /// Result of advancing a track by one step (nothing committed yet).
@@ -272,6 +302,12 @@ impl TargetEstimator {
     /// estimate (`size.rs`) measures against. Non-finite values are ignored.
     pub fn set_ground_d(&mut self, ground_d_m: Option<f64>) {
         self.ground_d_m = ground_d_m.filter(|g| g.is_finite());
+    }
+
+    /// The models' probabilities `[quiet, manoeuvring]` (`imm.rs`), while tracking with
+    /// `[estimator.manoeuvre]`.
+    pub fn model_probabilities(&self) -> Option<Probabilities> {
+        self.track.and_then(|t| t.models).map(|m| m.mu)
     }
 
     /// The online scale of the configured target size (`size.rs`).
@@ -418,10 +454,9 @@ impl TargetEstimator {
         }
         let pose = self.pose(t_s, vehicle);
         let q = self.adaptive.status();
-        let (pred, _) = self.predict(&track, &pose, &q.q_diag).ok()?;
         let ctx = self.context(&pose, track.heading_rad);
-        let mp = self.ukf.predict_measurement(&pred.belief, &FullMeasurement(&ctx)).ok()?;
-        Some(BoxGate { est: self, track, pose, x_pred: pred.belief.x, mp: mp.rows(BOX_IDX) })
+        let bank = self.predict_bank(&track, &pose, &q.q_diag, &ctx).ok()?;
+        Some(BoxGate { est: self, track, pose, x_pred: bank.x_pred, mp: bank.mp.rows(BOX_IDX) })
     }
 
     /// The box rows' noise: the detector's (`BoxMeasurement::r_diag`) plus, for the box model,
@@ -495,6 +530,7 @@ impl TargetEstimator {
             velocity_confident: horizontal_velocity_std(&P) < self.cfg.velocity_confident_std_mps,
             range_m: (r_q_ned_m - r_c).norm(),
             q_diag: t.q_diag,
+            p_manoeuvre: t.models.map(|m| m.mu[MANOEUVRE]),
         })
     }
 
@@ -599,17 +635,50 @@ impl TargetEstimator {
         CameraMotion { R_ne0: prev.kin.R_ne, w_e_radps, v_c_ned_mps }
     }
 
-    /// Predicts the track to `pose` (a zero interval predicts nothing), and the camera
-    /// motion it used.
-    fn predict(&self, track: &Track, pose: &Pose, q_ref: &StateVector) -> Result<(Prediction<N_X>, CameraMotion), UkfError> {
+    /// Predicts `belief` over `dt` (a zero interval predicts nothing) with the target's
+    /// acceleration noise scaled by `accel_scale`.
+    fn predict(&self, belief: &Belief<N_X>, motion: &CameraMotion, dt: f64, q_ref: &StateVector, accel_scale: f64) -> Result<Prediction<N_X>, UkfError> {
+        if !(dt > 0.0) {
+            return Ok(Prediction { belief: *belief, spread: belief.P, jittered: false });
+        }
+        let f = TargetProcess::new(motion, dt);
+        let mut q = *q_ref;
+        if accel_scale != 1.0 {
+            q.fixed_rows_mut::<3>(VEL).scale_mut(accel_scale);
+        }
+        let Q = self.process_noise(&belief.x, motion.R_ne0.matrix(), &q, dt);
+        self.ukf.predict(belief, &f, &Q)
+    }
+
+    /// Every model's prediction of the track to `pose` and its measurement, from the mixed
+    /// beliefs (IMM step 1), and their mixture.
+    fn predict_bank(&self, track: &Track, pose: &Pose, q_ref: &StateVector, ctx: &MeasurementContext) -> Result<BankPrediction, UkfError> {
         let dt = pose.t_s - track.pose.t_s;
         let motion = self.motion(&track.pose, pose);
-        if !(dt > 0.0) {
-            return Ok((Prediction { belief: track.belief, spread: track.belief.P, jittered: false }, motion));
+        let m = &self.cfg.manoeuvre;
+        let (n, c, starts) = match &track.models {
+            None => (1, [1.0, 0.0], [track.belief; N_MODELS]),
+            Some(models) => {
+                let (c, mixed) = imm::mix(&models.beliefs, &models.mu, &imm::transition(dt, &m.sojourn_s));
+                (N_MODELS, c, mixed)
+            }
+        };
+        let mut preds = [Prediction { belief: track.belief, spread: track.belief.P, jittered: false }; N_MODELS];
+        let mut mps = [MeasurementPrediction { z: SVector::zeros(), Pzz: SMatrix::zeros(), Pxz: SMatrix::zeros(), jittered: false }; N_MODELS];
+        for j in 0..n {
+            let scale = if j == MANOEUVRE { m.accel_scale } else { 1.0 };
+            preds[j] = self.predict(&starts[j], &motion, dt, q_ref, scale)?;
+            mps[j] = self.ukf.predict_measurement(&preds[j].belief, &FullMeasurement(ctx))?;
         }
-        let f = TargetProcess::new(&motion, dt);
-        let Q = self.process_noise(&track.belief.x, motion.R_ne0.matrix(), q_ref, dt);
-        Ok((self.ukf.predict(&track.belief, &f, &Q)?, motion))
+        let (x_pred, mp) = if n == 1 {
+            (preds[0].belief.x, mps[0])
+        } else {
+            let x = imm::combine(&[preds[0].belief, preds[1].belief], &c).x;
+            let (z, Pzz) = imm::combine_measurements(&[mps[0].z, mps[1].z], &[mps[0].Pzz, mps[1].Pzz], &c);
+            let Pxz = (0..n).fold(SMatrix::zeros(), |acc, j| acc + (mps[j].Pxz + (preds[j].belief.x - x) * (mps[j].z - z).transpose()) * c[j]);
+            (x, MeasurementPrediction { z, Pzz, Pxz, jittered: mps[0].jittered || mps[1].jittered })
+        };
+        Ok(BankPrediction { n, preds, mps, c, motion, x_pred, mp })
     }
 
     /// The process noise over `dt` from `q_ref` (per reference step), in the configured form
@@ -655,37 +724,61 @@ impl TargetEstimator {
     fn advance(&self, track: &Track, pose: &Pose, meas: Option<&BoxMeasurement>) -> Result<Advance, UkfError> {
         let dt = pose.t_s - track.pose.t_s;
         let q = self.adaptive.status();
-        let (pred, motion) = self.predict(track, pose, &q.q_diag)?;
         let ctx = self.context(pose, track.heading_rad);
-        let mp = self.ukf.predict_measurement(&pred.belief, &FullMeasurement(&ctx))?;
-        let jitters = pred.jittered as u64 + mp.jittered as u64;
+        let bank = self.predict_bank(track, pose, &q.q_diag, &ctx)?;
+        let n = bank.n;
+        let jitters = (0..n).map(|j| bank.preds[j].jittered as u64 + bank.mps[j].jittered as u64).sum::<u64>();
         let r_c = pose.kin.r_c_ned_m;
         let R_rc = self.r_rc();
-        let R_box = match meas {
-            Some(m) => self.box_noise(track, pose, &pred.belief.x, m),
+        let R_box_at = |x: &StateVector| match meas {
+            Some(m) => self.box_noise(track, pose, x, m),
             None => Matrix3::from_diagonal(&Vector3::new(self.cfg.r_diag[0], self.cfg.r_diag[1], self.cfg.r_diag[2])),
         };
+        let R_full_with = |R_box: Matrix3<f64>| {
+            let mut R = SMatrix::<f64, Z_ROWS, Z_ROWS>::zeros();
+            R.fixed_view_mut::<3, 3>(0, 0).copy_from(&R_box);
+            R.fixed_view_mut::<3, 3>(3, 3).copy_from(&R_rc);
+            R
+        };
+        // The fusion decision is the mixture's (the one model's without the IMM).
+        let R_box = R_box_at(&bank.x_pred);
         let box_nis = match meas {
-            Some(m) => Some(mp.rows(BOX_IDX).nis(&m.z, &R_box)?),
+            Some(m) => Some(bank.mp.rows(BOX_IDX).nis(&m.z, &R_box)?),
             None => None,
         };
         // A box beyond the gate but within `nis_inflate_max` is fused with its R inflated
-        // until its NIS is the gate's (`inflation_to_gate`).
-        let inflation = match (meas, box_nis) {
-            (Some(m), Some(nis)) if nis > self.cfg.nis_gate_box && nis <= self.cfg.nis_inflate_max => {
-                inflation_to_gate(&mp.rows(BOX_IDX), &m.z, &R_box, nis, self.cfg.nis_gate_box)
-            }
-            _ => 1.0,
+        // until its NIS is the gate's (`inflation_to_gate`), in each model by its own NIS.
+        let inflation = |mp: &MeasurementPrediction<N_X, Z_ROWS>, m: &BoxMeasurement, R: &Matrix3<f64>, nis: f64| {
+            if nis > self.cfg.nis_gate_box { inflation_to_gate(&mp.rows(BOX_IDX), &m.z, R, nis, self.cfg.nis_gate_box) } else { 1.0 }
         };
-        let mut R_full = SMatrix::<f64, Z_ROWS, Z_ROWS>::zeros();
-        R_full.fixed_view_mut::<3, 3>(0, 0).copy_from(&(R_box * inflation));
-        R_full.fixed_view_mut::<3, 3>(3, 3).copy_from(&R_rc);
-        let (belief, fusion, delta_x, nu_box) = match (meas, box_nis) {
+        let R_full = R_full_with(match (meas, box_nis) {
+            (Some(m), Some(nis)) if nis <= self.cfg.nis_inflate_max => R_box * inflation(&bank.mp, m, &R_box, nis),
+            _ => R_box,
+        });
+        let mut beliefs = [track.belief; N_MODELS];
+        let mut mu = bank.c;
+        let (fusion, delta_x, nu_box) = match (meas, box_nis) {
             (Some(m), Some(nis)) if nis <= self.cfg.nis_gate_box.max(self.cfg.nis_inflate_max) => {
                 let z = SVector::<f64, Z_ROWS>::from([m.z.x, m.z.y, m.z.z, r_c.x, r_c.y, r_c.z]);
-                let c = self.ukf.correct(&pred.belief, &mp, &z, &R_full)?;
-                let nu_box = Vector3::new(c.innovation[0], c.innovation[1], c.innovation[2]);
-                (c.belief, Fusion::Fused { nis }, Some(c.K * c.innovation), Some(nu_box))
+                let mut log_likelihood = [f64::NEG_INFINITY; N_MODELS];
+                let mut delta_x = None;
+                for j in 0..n {
+                    let (mp_j, x_j) = (&bank.mps[j], &bank.preds[j].belief.x);
+                    let R_j = if n == 1 { R_box } else { R_box_at(x_j) };
+                    let (nis_j, log_det_j) = mp_j.rows(BOX_IDX).nis_log_det(&m.z, &R_j)?;
+                    log_likelihood[j] = -0.5 * (nis_j + log_det_j);
+                    let R_j = if n == 1 { R_full } else { R_full_with(R_j * inflation(mp_j, m, &R_j, nis_j)) };
+                    let c = self.ukf.correct(&bank.preds[j].belief, mp_j, &z, &R_j)?;
+                    beliefs[j] = c.belief;
+                    if j == CV {
+                        delta_x = Some(c.K * c.innovation);
+                    }
+                }
+                if n > 1 {
+                    mu = imm::posterior(&bank.c, &log_likelihood).unwrap_or(bank.c);
+                }
+                let nu_box = m.z - Vector3::new(bank.mp.z[0], bank.mp.z[1], bank.mp.z[2]);
+                (Fusion::Fused { nis }, delta_x, Some(nu_box))
             }
             (m, nis) => {
                 // Without a box, the camera position says nothing about the target that the
@@ -695,25 +788,31 @@ impl TargetEstimator {
                 // "corrects" the velocity with that bias: measured on `occlusions`, the
                 // velocity ran away within a 2-s blackout. So by default a box-less step only
                 // predicts (`coast_fuse_rc`).
-                let c = if self.cfg.coast_fuse_rc {
-                    self.ukf.correct(&pred.belief, &mp.rows(RC_IDX), &r_c, &R_rc)?.belief
-                } else {
-                    self.reanchored(&pred.belief, pose, &q.q_diag, dt).ok_or(UkfError::NonFinite)?
-                };
-                let nu_box = m.map(|m| m.z - Vector3::new(mp.z[0], mp.z[1], mp.z[2]));
+                for j in 0..n {
+                    let pred = &bank.preds[j].belief;
+                    beliefs[j] = if self.cfg.coast_fuse_rc {
+                        self.ukf.correct(pred, &bank.mps[j].rows(RC_IDX), &r_c, &R_rc)?.belief
+                    } else {
+                        self.reanchored(pred, pose, &q.q_diag, dt).ok_or(UkfError::NonFinite)?
+                    };
+                }
+                let nu_box = m.map(|m| m.z - Vector3::new(bank.mp.z[0], bank.mp.z[1], bank.mp.z[2]));
                 let fusion = match nis {
                     Some(nis) => Fusion::BoxRejected { nis },
                     None => Fusion::CameraOnly,
                 };
-                (c, fusion, None, nu_box)
+                (fusion, None, nu_box)
             }
         };
+        let belief = if n == 1 { beliefs[0] } else { imm::combine(&beliefs, &mu) };
         // D_k = P_k + K ε εᵀ Kᵀ − S_pred (diagonal), per reference step; only from steps
-        // that fused a box and integrated an interval.
+        // that fused a box and integrated an interval. The constant-velocity model's: the
+        // paper's adaptive Q estimates that model's noise.
         let q_sample = match delta_x {
             Some(dx) if dt > 0.0 => {
                 let per_ref = self.cfg.q_reference_dt_s / dt;
-                Some(StateVector::from_fn(|i, _| (belief.P[(i, i)] + dx[i] * dx[i] - pred.spread[(i, i)]) * per_ref))
+                let (P, spread) = (&beliefs[CV].P, &bank.preds[CV].spread);
+                Some(StateVector::from_fn(|i, _| (P[(i, i)] + dx[i] * dx[i] - spread[(i, i)]) * per_ref))
             }
             _ => None,
         };
@@ -723,6 +822,7 @@ impl TargetEstimator {
             Fusion::BoxRejected { .. } => track.rejected_in_row + 1,
             _ => track.rejected_in_row,
         };
+        let models = track.models.map(|_| Models { beliefs, mu });
         let mut next = Track {
             rejected_in_row,
             belief,
@@ -733,13 +833,14 @@ impl TargetEstimator {
             heading_std_rad: track.heading_std_rad,
             t_last_box_s: if fused_box { pose.t_s } else { track.t_last_box_s },
             q_diag: q.q_diag,
+            models,
         };
         self.update_heading(&mut next, if fused_box { meas } else { None }, dt);
-        let nu_rc = r_c - Vector3::new(mp.z[3], mp.z[4], mp.z[5]);
+        let nu_rc = r_c - Vector3::new(bank.mp.z[3], bank.mp.z[4], bank.mp.z[5]);
         Ok(Advance {
             track: next,
             inputs: StepInputs {
-                motion,
+                motion: bank.motion,
                 R_ne: pose.kin.R_ne,
                 r_c_ned_m: r_c,
                 measured_box: meas.copied(),
@@ -748,7 +849,7 @@ impl TargetEstimator {
                 heading_std_rad: track.heading_std_rad,
             },
             fusion,
-            innovation: Innovation { z_pred: mp.z, S: mp.Pzz + R_full, nu_box, nu_rc },
+            innovation: Innovation { z_pred: bank.mp.z, S: bank.mp.Pzz + R_full, nu_box, nu_rc },
             q_sample,
             jitters,
             q_adapted: q.adapted,
@@ -881,6 +982,7 @@ impl TargetEstimator {
             t_last_box_s: pose.t_s,
             q_diag: self.adaptive.status().q_diag,
             rejected_in_row: 0,
+            models: self.cfg.manoeuvre.enabled.then(|| Models::start(belief, imm::stationary(&self.cfg.manoeuvre.sojourn_s))),
         })
     }
 
@@ -901,6 +1003,10 @@ impl TargetEstimator {
         let old = &adv.track.belief;
         track.belief.x.fixed_rows_mut::<3>(VEL).copy_from(&old.x.fixed_rows::<3>(VEL));
         track.belief.P.fixed_view_mut::<3, 3>(VEL, VEL).copy_from(&old.P.fixed_view::<3, 3>(VEL, VEL));
+        // The models restart from the new belief with what they knew of the motion.
+        if let (Some(models), Some(old)) = (track.models.as_mut(), adv.track.models) {
+            *models = Models::start(track.belief, old.mu);
+        }
         if adv.track.heading_from_velocity {
             track.heading_rad = adv.track.heading_rad;
             track.heading_std_rad = adv.track.heading_std_rad;
@@ -1155,13 +1261,21 @@ mod tests {
         est.estimate().is_some_and(|e| e.x.iter().chain(e.P.iter()).all(|v| v.is_finite()))
     }
 
+    /// Sets the covariance of the track's belief and of every model's.
+    fn set_covariance(est: &mut TargetEstimator, P: StateCovariance) {
+        let track = est.track.as_mut().unwrap();
+        track.belief.P = P;
+        for b in track.models.iter_mut().flat_map(|m| m.beliefs.iter_mut()) {
+            b.P = P;
+        }
+    }
+
     #[test]
     fn a_semidefinite_covariance_is_rescued_by_jitter() {
         let (mut est, s) = warmed(100);
-        let track = est.track.as_mut().unwrap();
         // Rank one: Cholesky fails without jitter.
-        let v = StateVector::from_fn(|i, _| track.belief.P[(i, i)].sqrt());
-        track.belief.P = v * v.transpose();
+        let v = StateVector::from_fn(|i, _| est.track.unwrap().belief.P[(i, i)].sqrt());
+        set_covariance(&mut est, v * v.transpose());
         let x = &s[100];
         let rep = est.step(x.t_s, &x.vehicle, x.bbox.as_ref()).unwrap();
         assert!(est.counters().cholesky_jitter >= 1, "{:?}", est.counters());
@@ -1173,7 +1287,7 @@ mod tests {
     fn an_indefinite_or_non_finite_covariance_resets_and_restarts_from_the_box() {
         for bad in [-StateCovariance::identity(), StateCovariance::from_element(f64::NAN)] {
             let (mut est, s) = warmed(100);
-            est.track.as_mut().unwrap().belief.P = bad;
+            set_covariance(&mut est, bad);
             let x = &s[100];
             let rep = est.step(x.t_s, &x.vehicle, x.bbox.as_ref()).unwrap();
             assert!(
@@ -1184,16 +1298,17 @@ mod tests {
             assert!(finite(&est));
             // Without a box, the same failure leaves no estimate rather than a bad one.
             let (mut est, s) = warmed(100);
-            est.track.as_mut().unwrap().belief.P = bad;
+            set_covariance(&mut est, bad);
             let rep = est.step(s[100].t_s, &s[100].vehicle, None).unwrap();
             assert!(matches!(rep.fusion, Fusion::Reset { reason: ResetReason::Numerical { .. } }), "{rep:?}");
             assert!(est.estimate().is_none());
         }
     }
 
-    /// Four seconds without a box, the vehicle yawing: the features stay the target's position
-    /// seen from the camera (re-anchored every box-less step), the track is not dropped, and
-    /// the prediction's position error stays that of its velocity error.
+    /// Four seconds without a box, the vehicle yawing: each model's features stay its target
+    /// position seen from the camera (re-anchored every box-less step; their mixture's, to the
+    /// curvature of the features between the models' positions), the track is not dropped,
+    /// and the prediction's position error stays that of its velocity error.
     #[test]
     fn a_four_second_coast_keeps_the_features_on_the_predicted_position() {
         let (mut est, s) = warmed(300);
@@ -1204,12 +1319,15 @@ mod tests {
             let t = last.t_s + 0.02 * k as f64;
             let r = est.step(t, &v, None).unwrap();
             assert!(!matches!(r.fusion, Fusion::Reset { .. }), "dropped at step {k}: {:?}", r.fusion);
-            let e = est.estimate().unwrap();
             let kin = camera_kinematics(est.config().frame, &v, &CameraMount::default());
-            let p_e = kin.R_ne.inverse() * (e.r_q_ned_m - kin.r_c_ned_m);
-            let f = features_of_point(&p_e);
-            for i in 0..3 {
-                assert!((e.x[X1 + i] - f[i]).abs() <= 1e-9 * f[i].abs().max(1.0), "step {k}: {} vs {}", e.x[X1 + i], f[i]);
+            let track = est.track.unwrap();
+            let models = track.models.expect("the IMM is on by default");
+            for (b, tol) in models.beliefs.iter().map(|b| (b, 1e-9)).chain([(&track.belief, 1e-6)]) {
+                let p_e = kin.R_ne.inverse() * (Vector3::new(b.x[POS], b.x[POS + 1], b.x[POS + 2]) - kin.r_c_ned_m);
+                let f = features_of_point(&p_e);
+                for i in 0..3 {
+                    assert!((b.x[X1 + i] - f[i]).abs() <= tol * f[i].abs().max(1.0), "step {k}: {} vs {}", b.x[X1 + i], f[i]);
+                }
             }
         }
         assert!(finite(&est));

@@ -139,11 +139,18 @@ impl<const N: usize, const M: usize> MeasurementPrediction<N, M> {
 
     /// Normalised innovation squared of `z` with noise `R`: `νᵀ (Pzz + R)⁻¹ ν`.
     pub fn nis(&self, z: &SVector<f64, M>, R: &SMatrix<f64, M, M>) -> Result<f64, UkfError> {
+        self.nis_log_det(z, R).map(|(nis, _)| nis)
+    }
+
+    /// The NIS and `ln det (Pzz + R)`: the Gaussian log likelihood of `z` is
+    /// `−(nis + ln det + M ln 2π) / 2`.
+    pub fn nis_log_det(&self, z: &SVector<f64, M>, R: &SMatrix<f64, M, M>) -> Result<(f64, f64), UkfError> {
         let S = self.Pzz + R;
         let l = cholesky(&S).ok_or(UkfError::InnovationNotPositiveDefinite)?;
         let e = forward_solve(&l, &(z - self.z));
         let nis = e.dot(&e);
-        if nis.is_finite() { Ok(nis) } else { Err(UkfError::NonFinite) }
+        let log_det = 2.0 * (0..M).map(|i| l[(i, i)].ln()).sum::<f64>();
+        if nis.is_finite() && log_det.is_finite() { Ok((nis, log_det)) } else { Err(UkfError::NonFinite) }
     }
 }
 

@@ -369,6 +369,7 @@ pub fn run(scenario: &Scenario, variant: &Variant, progress: &mut dyn FnMut(f64)
             q_vel: est.map(|e| e.q_diag[crate::estimator::idx::VEL]),
             edge_noise_px: core.target().estimator().edge_noise_px(),
             size_scale: core.target().estimator().size_scale(),
+            p_manoeuvre: core.target().estimator().model_probabilities().map(|mu| mu[crate::estimator::imm::MANOEUVRE]),
         });
         step_vehicle(&mut vehicle, &flown, substeps, dt_phys_s);
         if tick % report_every == 0 {

@@ -85,6 +85,8 @@ pub struct Sample {
     pub edge_noise_px: f64,
     /// The estimator's online scale of the configured target size.
     pub size_scale: f64,
+    /// The manoeuvre model's probability (`imm.rs`), while tracking with the IMM.
+    pub p_manoeuvre: Option<f64>,
 }
 
 impl Sample {

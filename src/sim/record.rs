@@ -48,6 +48,7 @@ pub const CSV_COLUMNS: &[&str] = &[
     "q_vel",
     "edge_noise_px",
     "size_scale",
+    "p_manoeuvre",
 ];
 
 fn opt(v: Option<f64>) -> String {
@@ -98,6 +99,7 @@ pub fn csv(samples: &[Sample]) -> String {
             opt(x.q_vel),
             format!("{:.4}", x.edge_noise_px),
             format!("{:.5}", x.size_scale),
+            opt(x.p_manoeuvre),
         ];
         let _ = writeln!(s, "{}", fields.join(","));
     }

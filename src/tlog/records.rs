@@ -23,7 +23,8 @@
 //!   `"TGT_FEAT"`: `x1, x2, x3` (estimator frame); `"TGT_PSD"` / `"TGT_VSD"`: standard
 //!   deviations of position / velocity (NED, from the diagonal of P).
 //! - `NAMED_VALUE_FLOAT "TGT_NIS"`: NIS of the update (NaN: no update this step);
-//!   `"TGT_RANGE"`: camera–target distance (m).
+//!   `"TGT_RANGE"`: camera–target distance (m); `"TGT_PMAN"`: the manoeuvre model's
+//!   probability (`estimator::imm`; NaN without it).
 //! - `NAMED_VALUE_INT "TGT_FUSE"`: fusion status code (`FusionCode`); `"TGT_VCONF"`: 1 if the
 //!   velocity is confident enough to act on.
 //!
@@ -42,7 +43,7 @@
 //!
 //! # Public API
 //! - `Recorder::new(start_unix_us)`, `detection(frame, selected, w_px, h_px) -> Vec<MavMessage>`,
-//!   `estimate(t_unix_us, &Estimate, nis, FusionCode) -> [MavMessage; 9]`, `reset(t_unix_us)`
+//!   `estimate(t_unix_us, &Estimate, nis, FusionCode) -> [MavMessage; 10]`, `reset(t_unix_us)`
 //! - `RecordDecoder::push(&MavMessage) -> Option<DetectionRecord>` (for replay)
 //! - `FusionCode`, the `NAME_*` constants
 
@@ -65,6 +66,7 @@ pub const NAME_TGT_PSD: &str = "TGT_PSD";
 pub const NAME_TGT_VSD: &str = "TGT_VSD";
 pub const NAME_TGT_NIS: &str = "TGT_NIS";
 pub const NAME_TGT_RANGE: &str = "TGT_RANGE";
+pub const NAME_TGT_PMAN: &str = "TGT_PMAN";
 pub const NAME_TGT_FUSE: &str = "TGT_FUSE";
 pub const NAME_TGT_VCONF: &str = "TGT_VCONF";
 pub const NAME_TGT_RESET: &str = "TGT_RESET";
@@ -191,7 +193,7 @@ impl Recorder {
     }
 
     /// The records of one estimator step at `t_unix_us`.
-    pub fn estimate(&self, t_unix_us: u64, est: &Estimate, nis: Option<f64>, code: FusionCode) -> [MavMessage; 9] {
+    pub fn estimate(&self, t_unix_us: u64, est: &Estimate, nis: Option<f64>, code: FusionCode) -> [MavMessage; 10] {
         let sd = |i: usize| est.P[(i, i)].max(0.0).sqrt();
         let (p, v) = (idx::POS, idx::VEL);
         [
@@ -202,6 +204,7 @@ impl Recorder {
             debug_vect(NAME_TGT_VSD, t_unix_us, sd(v), sd(v + 1), sd(v + 2)),
             self.named_float(t_unix_us, NAME_TGT_NIS, nis.unwrap_or(f64::NAN)),
             self.named_float(t_unix_us, NAME_TGT_RANGE, est.range_m),
+            self.named_float(t_unix_us, NAME_TGT_PMAN, est.p_manoeuvre.unwrap_or(f64::NAN)),
             self.named_int(t_unix_us, NAME_TGT_FUSE, code as i32),
             self.named_int(t_unix_us, NAME_TGT_VCONF, est.velocity_confident as i32),
         ]
@@ -354,6 +357,7 @@ mod tests {
             velocity_confident: true,
             range_m: 20.0,
             q_diag: crate::estimator::StateVector::zeros(),
+            p_manoeuvre: Some(0.25),
         };
         let rec = Recorder::new(1_000_000);
         let m = rec.estimate(3_500_000, &est, Some(2.5), FusionCode::Fused);
@@ -366,7 +370,7 @@ mod tests {
                 _ => panic!(),
             })
             .collect();
-        assert_eq!(names, ["TGT_POS", "TGT_VEL", "TGT_FEAT", "TGT_PSD", "TGT_VSD", "TGT_NIS", "TGT_RANGE", "TGT_FUSE", "TGT_VCONF"]);
+        assert_eq!(names, ["TGT_POS", "TGT_VEL", "TGT_FEAT", "TGT_PSD", "TGT_VSD", "TGT_NIS", "TGT_RANGE", "TGT_PMAN", "TGT_FUSE", "TGT_VCONF"]);
         assert!(names.iter().all(|n| n.len() <= 10));
         let MavMessage::DEBUG_VECT(p) = &m[0] else { panic!() };
         assert_eq!((p.time_usec, p.x, p.y, p.z), (3_500_000, 10.0, -5.0, 0.0));
@@ -374,7 +378,9 @@ mod tests {
         assert_eq!((sd.x, sd.y), (2.0, 1.0));
         let MavMessage::NAMED_VALUE_FLOAT(n) = &m[5] else { panic!() };
         assert_eq!((n.value, n.time_boot_ms), (2.5, 2500));
-        let MavMessage::NAMED_VALUE_INT(fu) = &m[7] else { panic!() };
+        let MavMessage::NAMED_VALUE_FLOAT(pm) = &m[7] else { panic!() };
+        assert_eq!(pm.value, 0.25);
+        let MavMessage::NAMED_VALUE_INT(fu) = &m[8] else { panic!() };
         assert_eq!(fu.value, 1);
     }
 }
