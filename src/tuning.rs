@@ -72,6 +72,7 @@ pub const TUNING_KEYS: &[&str] = &[
     "controller.angle_law.min_target_speed_mps",
     "controller.keep_out",
     "controller.closing_gate",
+    "controller.standoff_sigmas",
 ];
 
 /// The keys of `[estimator]` and `[controller]` that say what the user knows: the target's

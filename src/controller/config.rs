@@ -226,6 +226,13 @@ pub struct ControllerConfig {
     pub keep_out: KeepOutConfig,
     /// The centring gate on closing range.
     pub closing_gate: ClosingGateConfig,
+    /// The stand-off grows with how badly the target's position is known: the desired
+    /// distance is `d_exp + standoff_sigmas · σ_h` (at most `2 d_exp`), σ_h the larger
+    /// standard deviation of the estimated horizontal position (m). While boxes come σ_h is
+    /// centimetres; through a blackout it grows with the prediction's, and the vehicle stands
+    /// back as far as the target could have gone towards it, which also keeps the region it
+    /// could be in inside the image. 0: the paper's fixed `d_exp`.
+    pub standoff_sigmas: f64,
 }
 
 impl Default for ControllerConfig {
@@ -242,6 +249,7 @@ impl Default for ControllerConfig {
             angle_law: AngleLawConfig::default(),
             keep_out: KeepOutConfig::default(),
             closing_gate: ClosingGateConfig::default(),
+            standoff_sigmas: 1.0,
         }
     }
 }
@@ -258,6 +266,7 @@ impl Validate for ControllerConfig {
         self.angle_law.check(&ConfigError::key(key, "angle_law"), errors);
         self.keep_out.check(&ConfigError::key(key, "keep_out"), errors);
         self.closing_gate.check(&ConfigError::key(key, "closing_gate"), errors);
+        errors.check(ConfigError::in_range(key, "standoff_sigmas", self.standoff_sigmas, 0.0, 10.0));
     }
 }
 

@@ -218,9 +218,19 @@ impl Ibvs {
         &self.cfg
     }
 
-    /// The desired feature `s* = [x1*, x2*, 1/d_exp]`.
+    /// The desired feature `s* = [x1*, x2*, 1/d_exp]` of a target known exactly.
     pub fn desired_feature(&self) -> Vector3<f64> {
         Vector3::new(self.cfg.x1_star, self.cfg.x2_star, 1.0 / self.cfg.d_exp_m)
+    }
+
+    /// The desired distance for `est` (m): `d_exp` plus `standoff_sigmas` horizontal
+    /// position standard deviations, at most `2 d_exp` (`ControllerConfig::standoff_sigmas`).
+    pub fn desired_distance_m(&self, est: &Estimate) -> f64 {
+        let (a, b, c) = (est.P[(idx::POS, idx::POS)], est.P[(idx::POS, idx::POS + 1)], est.P[(idx::POS + 1, idx::POS + 1)]);
+        // The larger eigenvalue of the horizontal block.
+        let var_max = 0.5 * (a + c) + (0.25 * (a - c) * (a - c) + b * b).sqrt();
+        let margin_m = self.cfg.standoff_sigmas * var_max.max(0.0).sqrt();
+        self.cfg.d_exp_m + if margin_m.is_finite() { margin_m.min(self.cfg.d_exp_m) } else { 0.0 }
     }
 
     /// The command for one estimate (see the module doc for the law).
@@ -232,7 +242,7 @@ impl Ibvs {
         if s.z < X3_MIN_PER_M {
             return IbvsOutput::hold(IbvsFault::BadDepth);
         }
-        let error = s - self.desired_feature();
+        let error = s - Vector3::new(self.cfg.x1_star, self.cfg.x2_star, 1.0 / self.desired_distance_m(est));
         let closing_gain = closing_gain(&self.cfg.closing_gate, &error);
         let gated_error = Vector3::new(error.x, error.y, error.z * closing_gain);
         let L = interaction_matrix(s.x, s.y, s.z);
@@ -362,11 +372,12 @@ mod tests {
         VehicleLimits::from_envelope(&EnvelopeConfig::default())
     }
 
-    /// The law alone: no keep-out and no centring gate (the tests of the least-squares law
-    /// check `ė = −λ e` exactly, which both deliberately change).
+    /// The law alone: no keep-out, no centring gate, the fixed `d_exp` (the tests of the
+    /// least-squares law check `ė = −λ e` exactly, which all three deliberately change).
     fn law_only(mut cfg: ControllerConfig) -> ControllerConfig {
         cfg.keep_out.enabled = false;
         cfg.closing_gate.enabled = false;
+        cfg.standoff_sigmas = 0.0;
         cfg
     }
 
@@ -692,11 +703,34 @@ mod tests {
     }
 
     #[test]
+    fn the_stand_off_grows_with_the_position_uncertainty_up_to_twice_d_exp() {
+        let c = Ibvs::new(ControllerConfig::default(), limits()).unwrap();
+        let d_exp = c.config().d_exp_m;
+        let mut est = estimate(Vector3::new(0.0, 0.0, d_exp), Vector3::zeros(), Rotation3::identity(), true);
+        // Known to a millimetre: d_exp.
+        assert!((c.desired_distance_m(&est) - d_exp).abs() < 1e-2);
+        // σ 2 m along one horizontal axis, 1 m along the other, correlated: the larger
+        // eigenvalue's σ, times `standoff_sigmas`.
+        let (p, q) = (idx::POS, idx::POS + 1);
+        est.P[(p, p)] = 4.0;
+        est.P[(q, q)] = 4.0;
+        est.P[(p, q)] = 2.0;
+        est.P[(q, p)] = 2.0;
+        let expected = d_exp + c.config().standoff_sigmas * 6.0_f64.sqrt();
+        assert!((c.desired_distance_m(&est) - expected).abs() < 1e-9, "{} vs {expected}", c.desired_distance_m(&est));
+        // A lost position: at most twice d_exp; off: d_exp.
+        est.P[(p, p)] = 1e6;
+        assert_eq!(c.desired_distance_m(&est), 2.0 * d_exp);
+        let off = Ibvs::new(ControllerConfig { standoff_sigmas: 0.0, ..ControllerConfig::default() }, limits()).unwrap();
+        assert_eq!(off.desired_distance_m(&est), d_exp);
+    }
+
+    #[test]
     fn feed_forward_modes() {
         let v_q = Vector3::new(0.0, 0.0, 3.0);
         let at_goal = |confident| estimate(Vector3::new(0.0, 0.0, 5.5), v_q, Rotation3::identity(), confident);
         let fwd = |ff, confident| {
-            let mut cfg = ControllerConfig { feed_forward: ff, ..ControllerConfig::default() };
+            let mut cfg = law_only(ControllerConfig { feed_forward: ff, ..ControllerConfig::default() });
             cfg.angle_law.enabled = false;
             Ibvs::new(cfg, limits()).unwrap().command(&at_goal(confident), &hover()).camera_twist[DOF_VZ]
         };
