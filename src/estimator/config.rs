@@ -487,6 +487,8 @@ impl EstimatorConfig {
         c.adaptive_r.enabled = false;
         c.nis_inflate_max = c.nis_gate_box;
         c.size.enabled = false;
+        c.size.ground_fuse = false;
+        c.size.ground_direct = false;
         c.manoeuvre.enabled = false;
         c
     }

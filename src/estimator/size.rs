@@ -54,11 +54,35 @@ pub struct SizeConfig {
     /// (the filter's state is smooth, the ground the same), so the filter on `ln k` must not
     /// believe it knows the size better than this, or it stops following.
     pub min_std_rel: f64,
+    /// Fuse the ground as a pseudo-measurement inside the UKF (`tracker`, the ground row):
+    /// the bottom edge of each fused box, intersected with the ground, is the forward
+    /// distance of the box model's lowest corner. Needs the box model and a ground height.
+    pub ground_fuse: bool,
+    /// The documented threshold: the ground row is fused only where its standard deviation
+    /// (terrain, the bottom edge's pixel noise, the size's and heading's uncertainty in the
+    /// corner's offset from the centre) is at most this fraction of the forward distance
+    /// it measures, the camera at least `min_height_m` above the ground, and the bottom
+    /// edge clear of the image's edge.
+    pub ground_max_std_rel: f64,
+    /// Take the size from the ground row directly (`TargetEstimator::update_size`): each
+    /// fused box whose ground row passes the threshold gives a sample of `ln k` that does
+    /// not depend on the filter's range (the size that makes the box's area agree with the
+    /// range the bottom edge gives), so it may be fast.
+    pub ground_direct: bool,
+    /// The direct sample's threshold: the filter's ray to the target's centre at least this
+    /// far below the horizon (deg). The sample reads the size from where the centre stands
+    /// between the camera and the ground; with the centre at the camera's height it rests
+    /// on the filter's vertical estimate alone, which follows the camera's climbs (measured
+    /// at ×1.3 on the 1-m camera: k ran to 1.6 within 1.3 s and the car was lost). The
+    /// angle is the same in every scaled scene, so it does not depend on the size in use.
+    pub direct_min_depression_deg: f64,
+    /// Largest change of `k` per second from the direct samples (relative).
+    pub ground_max_rate_rel_per_s: f64,
 }
 
 impl Default for SizeConfig {
     fn default() -> Self {
-        Self { enabled: true, terrain_std_m: 0.1, min_height_m: 0.5, sample_interval_s: 0.5, max_step_rel: 0.05, prior_std_rel: 0.3, max_scale: 2.0, min_std_rel: 0.02 }
+        Self { enabled: true, terrain_std_m: 0.1, min_height_m: 0.5, sample_interval_s: 0.5, max_step_rel: 0.05, prior_std_rel: 0.3, max_scale: 2.0, min_std_rel: 0.02, ground_fuse: false, ground_max_std_rel: 0.15, ground_direct: true, direct_min_depression_deg: 2.0, ground_max_rate_rel_per_s: 0.5 }
     }
 }
 
@@ -71,6 +95,9 @@ impl Validate for SizeConfig {
         errors.check(ConfigError::in_range(key, "prior_std_rel", self.prior_std_rel, 1e-6, 10.0));
         errors.check(ConfigError::in_range(key, "max_scale", self.max_scale, 1.0, 100.0));
         errors.check(ConfigError::in_range(key, "min_std_rel", self.min_std_rel, 0.0, self.prior_std_rel));
+        errors.check(ConfigError::in_range(key, "ground_max_std_rel", self.ground_max_std_rel, 1e-6, 10.0));
+        errors.check(ConfigError::in_range(key, "direct_min_depression_deg", self.direct_min_depression_deg, 0.0, 90.0));
+        errors.check(ConfigError::in_range(key, "ground_max_rate_rel_per_s", self.ground_max_rate_rel_per_s, 1e-6, 100.0));
     }
 }
 
@@ -108,6 +135,11 @@ impl SizeScale {
         self.ln_k.exp()
     }
 
+    /// Standard deviation of `ln k` (relative size).
+    pub fn std_rel(&self) -> f64 {
+        self.var.sqrt()
+    }
+
     pub fn samples(&self) -> u64 {
         self.samples
     }
@@ -123,6 +155,26 @@ impl SizeScale {
         let y = (height_m / bottom_m).ln();
         let var_y = g.target_d_var_m2 / (bottom_m * bottom_m) + (self.cfg.terrain_std_m / height_m).powi(2);
         Some((y, var_y))
+    }
+
+    /// Takes in a direct sample `y` of `ln k` itself (not of the remaining error) with
+    /// variance `var_y`, `dt_s` after the previous box: a Kalman step on `ln k`, its change
+    /// at most `ground_max_rate_rel_per_s × dt_s`.
+    pub fn update_direct(&mut self, t_s: f64, dt_s: f64, y: f64, var_y: f64) {
+        if !self.cfg.enabled || !(y.is_finite() && var_y.is_finite() && var_y >= 0.0 && dt_s >= 0.0) {
+            return;
+        }
+        self.t_last_s = Some(t_s);
+        // The samples are not independent from box to box (the heading's and the box
+        // model's errors last): their information is counted as one sample per
+        // `sample_interval_s`, whatever the frame rate.
+        let var_y = var_y * (self.cfg.sample_interval_s / dt_s.max(1e-3)).max(1.0);
+        let gain = self.var / (self.var + var_y.max(1e-12));
+        let step_max = (self.cfg.ground_max_rate_rel_per_s * dt_s.min(1.0)).ln_1p();
+        let bound = self.cfg.max_scale.ln();
+        self.ln_k = (self.ln_k + (gain * (y - self.ln_k)).clamp(-step_max, step_max)).clamp(-bound, bound);
+        self.var = (self.var * (1.0 - gain)).max(self.cfg.min_std_rel * self.cfg.min_std_rel);
+        self.samples += 1;
     }
 
     /// Takes in the view at `t_s` (after a fused box), at most once per `sample_interval_s`.

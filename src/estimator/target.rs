@@ -410,6 +410,54 @@ impl MeasurementModel<N_X, Z_ROWS> for FullMeasurement<'_> {
     }
 }
 
+/// The ground row (`size.rs`, `[estimator.size] ground_fuse`): the forward distance, along
+/// `fwd_e` (the estimator frame's optical axis made horizontal, in `e` axes), from the camera
+/// to the box model's lowest corner in the real camera's image. A detector's box's bottom
+/// edge is that corner, and it stands on the ground: the bottom edge's ray intersected with
+/// the ground is the measurement, which needs no size; only the corner's offset from the
+/// centre (half a width or length, a far smaller lever than the range) carries the size.
+pub struct GroundRow<'a> {
+    pub ctx: &'a MeasurementContext,
+    pub fwd_e: Vector3<f64>,
+}
+
+impl GroundRow<'_> {
+    /// The offset (e axes, m) of the box model's corner lowest in the real image from the
+    /// centre at `p_e_m`; `None` for the flat model.
+    pub fn lowest_corner(&self, p_e_m: &Vector3<f64>) -> Option<Vector3<f64>> {
+        let ShapeGeometry::Box { corners_e_m, R_ce } = &self.ctx.shape else { return None };
+        let mut best = (f64::MIN, Vector3::zeros());
+        for c in corners_e_m.iter() {
+            let q = R_ce * (p_e_m + c);
+            let v = q.y / q.z.max(MIN_CORNER_DEPTH_M);
+            if v > best.0 {
+                best = (v, *c);
+            }
+        }
+        Some(best.1)
+    }
+
+    pub fn centre(&self, x: &StateVector) -> Vector3<f64> {
+        Vector3::new(x[X1], x[X2], 1.0) / self.ctx.guarded_x3(x[X3].abs())
+    }
+}
+
+impl MeasurementModel<N_X, 1> for GroundRow<'_> {
+    /// The features only.
+    const AFFINE_FROM: usize = POS;
+
+    #[inline(always)]
+    fn linear(&self, _dx: &StateVector) -> SVector<f64, 1> {
+        SVector::<f64, 1>::zeros()
+    }
+
+    fn measure(&self, x: &StateVector) -> SVector<f64, 1> {
+        let p = self.centre(x);
+        let c = self.lowest_corner(&p).unwrap_or_else(Vector3::zeros);
+        SVector::<f64, 1>::new(self.fwd_e.dot(&(p + c)))
+    }
+}
+
 /// A box as the filter measures it: in the estimator frame, in pixels of the (same)
 /// intrinsics, with the variances of its three rows.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -424,6 +472,9 @@ pub struct BoxMeasurement {
     /// variance, if the box is clear of the image's edges (a clipped box's shape is the
     /// image's): the box model's heading is measured from it (`tracker`, aspect heading).
     pub aspect_ln: Option<(f64, f64)>,
+    /// The ray (e axes, unnormalised) through the box's bottom edge at its centre column, if
+    /// the bottom edge is clear of the image's edge: the ground row's measurement.
+    pub bottom_ray_e: Option<Vector3<f64>>,
 }
 
 /// Largest roll (rad) at which a box is de-rolled: beyond it the inversion below becomes
@@ -530,7 +581,7 @@ mod tests {
         x[X2] = -0.05;
         x[X3] = 0.2;
         let b = ctx.box_rows(&x);
-        let m = BoxMeasurement { z: b, r_diag: Vector3::repeat(1.0), area_px2: b.z, aspect_ln: None };
+        let m = BoxMeasurement { z: b, r_diag: Vector3::repeat(1.0), area_px2: b.z, aspect_ln: None, bottom_ray_e: None };
         let f = initial_features(&ctx, &m, 6.9);
         assert!((f - Vector3::new(0.1, -0.05, 0.2)).norm() < 1e-12);
     }
@@ -546,7 +597,7 @@ mod tests {
         x[X2] = 0.12;
         x[X3] = 1.0 / 9.0;
         let b = ctx.box_rows(&x);
-        let m = BoxMeasurement { z: b, r_diag: Vector3::repeat(1.0), area_px2: b.z * b.z, aspect_ln: None };
+        let m = BoxMeasurement { z: b, r_diag: Vector3::repeat(1.0), area_px2: b.z * b.z, aspect_ln: None, bottom_ray_e: None };
         let f = initial_features(&ctx, &m, target.side_area_m2());
         assert!((f - Vector3::new(0.08, 0.12, 1.0 / 9.0)).norm() < 1e-6, "{f}");
     }

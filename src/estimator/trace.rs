@@ -154,6 +154,9 @@ pub fn record_replay(
     if cfg.manoeuvre.enabled {
         return Err(unreplayable(0, "the manoeuvre models (`[estimator.manoeuvre]`, `imm.rs`): trace v2 replays one filter"));
     }
+    // The size from the ground (`[estimator.size]`: the slow and direct samples, the ground
+    // row) needs a ground height, which a trace never sets (`set_ground_d`): it is off here.
+
     let mut est = TargetEstimator::new(*cfg, *intrinsics, *mount).map_err(|e| unreplayable(0, &e.to_string()))?;
     let k = intrinsics;
     let a = &cfg.adaptive_q;

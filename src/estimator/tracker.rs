@@ -18,7 +18,7 @@ use super::config::{AreaMeasurement, AreaNoise, EstimatorConfig, ProcessNoise, Q
 use super::idx::{POS, VEL, X1, X2, X3};
 use super::target::{
     context, derolled_extents, image_roll_rad, initial_features, position_jacobian, BoxMeasurement, CameraMotion,
-    features_of_point, FullMeasurement, MeasurementContext, ShapeGeometry, TargetProcess, BOX_IDX, RC_IDX, Z_ROWS,
+    features_of_point, FullMeasurement, GroundRow, MeasurementContext, ShapeGeometry, TargetProcess, BOX_IDX, RC_IDX, Z_ROWS,
 };
 use super::ukf::{Belief, MeasurementPrediction, Prediction, Ukf, UkfError};
 use super::{Estimate, StateCovariance, StateVector, N_SIGMA, N_X};
@@ -147,6 +147,8 @@ pub struct Counters {
     /// Axis-steps at which Q* sat at its floor / ceiling.
     pub q_at_floor: u64,
     pub q_at_ceiling: u64,
+    /// Fused boxes whose ground row was fused too (`[estimator.size] ground_fuse`).
+    pub ground_fused: u64,
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -217,6 +219,17 @@ struct Advance {
     q_adapted: bool,
     q_at_floor: usize,
     q_at_ceiling: usize,
+    ground_fused: bool,
+}
+
+/// The ground row's measurement for one box (`TargetEstimator::ground_obs`).
+struct GroundObs {
+    /// Forward distance (m) of the bottom edge's ground point from the camera.
+    y: f64,
+    /// Its variance from the terrain and the bottom edge's pixel noise (m²).
+    var: f64,
+    /// The horizontal forward axis in `e` axes.
+    fwd_e: Vector3<f64>,
 }
 
 /// One prediction of the box rows, against which candidate boxes are judged
@@ -421,7 +434,7 @@ impl TargetEstimator {
                     _ => {
                         let report = self.commit(adv, dt_s);
                         if matches!(report.fusion, Fusion::Fused { .. }) {
-                            self.update_size(t_s);
+                            self.update_size(t_s, dt_s, &pose, meas.as_ref());
                         }
                         Ok(report)
                     }
@@ -480,9 +493,20 @@ impl TargetEstimator {
     }
 
     /// After a fused box: the size estimate takes in where the filter's target stands
-    /// relative to the ground (box model, ground known).
-    fn update_size(&mut self, t_s: f64) {
-        let (Some(ground_d_m), Some(t), Shape::Box) = (self.ground_d_m, &self.track, self.cfg.target.shape) else { return };
+    /// relative to the ground (box model, ground known). With `ground_direct` and a ground
+    /// row that passes the threshold, the sample is direct: the centre's forward distance
+    /// the bottom edge gives (`y − offset` of the lowest corner) over the filter's, times the
+    /// measured box's linear size over the predicted one, is the remaining scale error with
+    /// the filter's range cancelled to first order (the predicted box shrinks as the
+    /// filter's range grows), so it does not chase the filter's transients.
+    fn update_size(&mut self, t_s: f64, dt_s: f64, pose: &Pose, meas: Option<&BoxMeasurement>) {
+        let (Some(ground_d_m), Some(t), Shape::Box) = (self.ground_d_m, self.track, self.cfg.target.shape) else { return };
+        if self.cfg.size.ground_direct {
+            if let Some(sample) = meas.and_then(|m| self.direct_size_sample(&t, pose, m)) {
+                self.size.update_direct(t_s, dt_s, sample.0, sample.1);
+                return;
+            }
+        }
         let view = GroundView {
             ground_d_m,
             camera_d_m: t.pose.kin.r_c_ned_m.z,
@@ -491,6 +515,41 @@ impl TargetEstimator {
             height_m: self.target_model().height_m,
         };
         self.size.update(t_s, &view);
+    }
+
+    /// The direct sample `(ln k, variance)` of the size: the ground sample of `size.rs`
+    /// (where the box model's bottom stands relative to the ground) taken on the filter's
+    /// scene rescaled about the camera until its box has the measured area, so that it
+    /// does not depend on whether the filter's range has followed the size yet.
+    fn direct_size_sample(&self, t: &Track, pose: &Pose, m: &BoxMeasurement) -> Option<(f64, f64)> {
+        let g = self.ground_d_m?;
+        let z_c = pose.kin.r_c_ned_m.z;
+        let h_cam = g - z_c;
+        if !(h_cam >= self.cfg.size.min_height_m) {
+            return None;
+        }
+        let ctx = self.context(pose, t.heading_rad);
+        let x = &t.belief.x;
+        let a_pred = ctx.box_rows(x).z;
+        // The scale about the camera that gives the measured area (area ∝ 1/range²).
+        let (s, var_ln_s) = match self.cfg.area_measurement {
+            AreaMeasurement::Area => ((a_pred / m.z.z).sqrt(), 0.25 * m.r_diag.z / (m.z.z * m.z.z)),
+            AreaMeasurement::Sqrt => (a_pred / m.z.z, m.r_diag.z / (m.z.z * m.z.z)),
+        };
+        let d = x[POS + 2] - z_c;
+        let range = (Vector3::new(x[POS], x[POS + 1], x[POS + 2]) - pose.kin.r_c_ned_m).norm();
+        if !(d >= range * self.cfg.size.direct_min_depression_deg.to_radians().sin()) {
+            return None;
+        }
+        let half_h = 0.5 * self.target_model().height_m;
+        let bottom = s * d + half_h;
+        let var_z = t.belief.P[(POS + 2, POS + 2)];
+        if !(s.is_finite() && s > 0.0 && bottom >= 0.1 * h_cam) {
+            return None;
+        }
+        let y = self.size.scale().ln() + (h_cam / bottom).ln();
+        let var = (s * s * var_z + (s * d).powi(2) * var_ln_s) / (bottom * bottom) + (self.cfg.size.terrain_std_m / h_cam).powi(2);
+        (y.is_finite() && var.is_finite()).then_some((y, var))
     }
 
     /// The box model heading's standard deviation (rad).
@@ -601,8 +660,81 @@ impl TargetEstimator {
             r_diag: Vector3::new(self.cfg.r_diag[0] * centre_scale, self.cfg.r_diag[1] * centre_scale, r3),
             area_px2: g.area_px2,
             aspect_ln: self.measured_aspect(b, edge_var_px2),
+            bottom_ray_e: self.bottom_ray(b, &R_ec),
         };
         (m.z.iter().chain(m.r_diag.iter()).all(|v| v.is_finite()) && r3 > 0.0).then_some(m)
+    }
+
+    /// The ray (e axes) through the box's bottom edge at its centre column, unless the
+    /// bottom edge touches the image's edge (then it is the image's, not the target's).
+    fn bottom_ray(&self, b: &BoxPx, R_ec: &Rotation3<f64>) -> Option<Vector3<f64>> {
+        let k = &self.intrinsics;
+        (b.y1 < k.height_px as f64 - ASPECT_EDGE_MARGIN_PX).then(|| R_ec * Vector3::new((b.centre_u() - k.cu) / k.fx, (b.y1 - k.cv) / k.fy, 1.0))
+    }
+
+    /// The ground row's measurement for a box (`GroundObs`), if the feature is on, the box
+    /// model in use, the ground known, the camera at least `min_height_m` above it and the
+    /// bottom edge's ray pointing down at it.
+    fn ground_obs(&self, pose: &Pose, m: &BoxMeasurement) -> Option<GroundObs> {
+        self.cfg.size.ground_fuse.then(|| self.ground_obs_any(pose, m)).flatten()
+    }
+
+    /// `ground_obs` whether or not the row is fused (the direct size sample's too).
+    fn ground_obs_any(&self, pose: &Pose, m: &BoxMeasurement) -> Option<GroundObs> {
+        let sc = &self.cfg.size;
+        let (Shape::Box, Some(g), Some(ray_e)) = (self.cfg.target.shape, self.ground_d_m, m.bottom_ray_e) else { return None };
+        let R_ne = pose.kin.R_ne;
+        let h_cam = g - pose.kin.r_c_ned_m.z;
+        if !(h_cam >= sc.min_height_m) {
+            return None;
+        }
+        let axis = R_ne * Vector3::z();
+        let fwd_n = Vector3::new(axis.x, axis.y, 0.0);
+        if !(fwd_n.norm() > 0.1) {
+            return None;
+        }
+        let fwd_n = fwd_n.normalize();
+        let forward = |ray_e: &Vector3<f64>| {
+            let d = R_ne * ray_e;
+            (d.z > 1e-3).then(|| h_cam * fwd_n.dot(&d) / d.z)
+        };
+        let y = forward(&ray_e)?;
+        // One pixel down the image, in e axes.
+        let dray = pose.R_ec * Vector3::new(0.0, 1.0 / self.intrinsics.fy, 0.0);
+        let J_px = (forward(&(ray_e + dray))? - forward(&(ray_e - dray))?) * 0.5;
+        let var = (sc.terrain_std_m * y / h_cam).powi(2) + J_px * J_px * self.noise.sigma_px().powi(2);
+        (y > 0.0 && var.is_finite()).then(|| GroundObs { y, var, fwd_e: R_ne.inverse() * fwd_n })
+    }
+
+    /// Fuses the ground row into `belief` (after its box) where it is informative (the
+    /// threshold `ground_max_std_rel`); the belief unchanged otherwise.
+    fn fuse_ground(&self, belief: Belief<N_X>, obs: &GroundObs, track: &Track, pose: &Pose, ctx: &MeasurementContext) -> Result<(Belief<N_X>, bool), UkfError> {
+        let row = GroundRow { ctx, fwd_e: obs.fwd_e };
+        let p = row.centre(&belief.x);
+        let Some(c) = row.lowest_corner(&p) else { return Ok((belief, false)) };
+        // The corner's offset from the centre carries the size's and the heading's
+        // uncertainty into the row.
+        let offset = obs.fwd_e.dot(&c);
+        let mut var = obs.var + (offset * self.size.std_rel()).powi(2);
+        let sigma_psi = self.heading_std_rad(track);
+        if sigma_psi > 0.0 {
+            const D: f64 = 0.01;
+            let at = |d: f64| {
+                let ctx_d = self.context(pose, track.heading_rad + d);
+                let r = GroundRow { ctx: &ctx_d, fwd_e: obs.fwd_e };
+                r.lowest_corner(&p).map(|c| obs.fwd_e.dot(&c))
+            };
+            if let (Some(a), Some(b)) = (at(D), at(-D)) {
+                let J = (a - b) / (2.0 * D);
+                var += (J * sigma_psi).powi(2).min((0.5 * offset).powi(2) + 1.0);
+            }
+        }
+        if !(var.sqrt() <= self.cfg.size.ground_max_std_rel * obs.y) {
+            return Ok((belief, false));
+        }
+        let mp = self.ukf.predict_measurement(&belief, &row)?;
+        let c = self.ukf.correct(&belief, &mp, &SVector::<f64, 1>::new(obs.y), &SMatrix::<f64, 1, 1>::new(var))?;
+        Ok((c.belief, true))
     }
 
     /// `ln(w/h)` of a detector's box and its variance (each edge independent with variance
@@ -757,6 +889,10 @@ impl TargetEstimator {
         });
         let mut beliefs = [track.belief; N_MODELS];
         let mut mu = bank.c;
+        let ground = meas.and_then(|m| self.ground_obs(pose, m));
+        let mut ground_fused = false;
+        // The adaptive Q's sample is the box's update alone (the paper's method).
+        let mut box_P_cv = track.belief.P;
         let (fusion, delta_x, nu_box) = match (meas, box_nis) {
             (Some(m), Some(nis)) if nis <= self.cfg.nis_gate_box.max(self.cfg.nis_inflate_max) => {
                 let z = SVector::<f64, Z_ROWS>::from([m.z.x, m.z.y, m.z.z, r_c.x, r_c.y, r_c.z]);
@@ -772,6 +908,12 @@ impl TargetEstimator {
                     beliefs[j] = c.belief;
                     if j == CV {
                         delta_x = Some(c.K * c.innovation);
+                        box_P_cv = c.belief.P;
+                    }
+                    if let Some(obs) = &ground {
+                        let (b, fused) = self.fuse_ground(beliefs[j], obs, track, pose, &ctx)?;
+                        beliefs[j] = b;
+                        ground_fused |= fused;
                     }
                 }
                 if n > 1 {
@@ -811,7 +953,7 @@ impl TargetEstimator {
         let q_sample = match delta_x {
             Some(dx) if dt > 0.0 => {
                 let per_ref = self.cfg.q_reference_dt_s / dt;
-                let (P, spread) = (&beliefs[CV].P, &bank.preds[CV].spread);
+                let (P, spread) = (&box_P_cv, &bank.preds[CV].spread);
                 Some(StateVector::from_fn(|i, _| (P[(i, i)] + dx[i] * dx[i] - spread[(i, i)]) * per_ref))
             }
             _ => None,
@@ -855,6 +997,7 @@ impl TargetEstimator {
             q_adapted: q.adapted,
             q_at_floor: q.at_floor,
             q_at_ceiling: q.at_ceiling,
+            ground_fused,
         })
     }
 
@@ -895,6 +1038,7 @@ impl TargetEstimator {
         c.cholesky_jitter += adv.jitters;
         c.q_at_floor += adv.q_at_floor as u64;
         c.q_at_ceiling += adv.q_at_ceiling as u64;
+        c.ground_fused += adv.ground_fused as u64;
         match adv.fusion {
             Fusion::Fused { .. } => c.fused += 1,
             Fusion::BoxRejected { .. } => c.box_rejected += 1,
@@ -1212,6 +1356,47 @@ fn ukf_error_name(e: UkfError) -> &'static str {
 mod tests {
     use super::*;
     use crate::estimator::synthetic::{stream, Sample, SyntheticConfig};
+
+    /// The mean position error (% of range) over `[t0, t1]` s of an estimator told the
+    /// default car while the truth is `scale` times it, camera about 1 m above the ground.
+    fn size_error_pct(scale: f64, ground: bool, direct: bool, t0: f64, t1: f64) -> (f64, f64) {
+        let k = Intrinsics::default();
+        let told = TargetConfig { shape: Shape::Box, ..TargetConfig::default() };
+        let truth = TargetConfig { length_m: told.length_m * scale, width_m: told.width_m * scale, height_m: told.height_m * scale, ..told };
+        let s = stream(&SyntheticConfig { steps: (t1 / 0.02) as usize + 1, dropout_prob: 0.0, edge_noise_px: 2.0, target: truth, ..SyntheticConfig::default() }, &k, &CameraMount::default());
+        let mut cfg = EstimatorConfig { target: told, ..EstimatorConfig::default() };
+        cfg.size.ground_direct = direct;
+        let mut est = TargetEstimator::new(cfg, k, CameraMount::default()).unwrap();
+        if ground {
+            // The stream's ground: the target's centre stands half its height above D = 0.
+            est.set_ground_d(Some(0.0));
+        }
+        let (mut sum, mut n) = (0.0, 0);
+        for x in &s {
+            est.step(x.t_s, &x.vehicle, x.bbox.as_ref()).unwrap();
+            if let (Some(e), true) = (est.estimate(), x.t_s >= t0) {
+                sum += 100.0 * (e.r_q_ned_m - x.target_centre_ned_m).norm() / e.range_m.max(1e-3);
+                n += 1;
+            }
+        }
+        (sum / n.max(1) as f64, est.size_scale())
+    }
+
+    /// Issue 9, "Range without a known size": told a car 1/0.7 times too large, the direct
+    /// ground sample of the size brings the range within 4 % (mean over 3–10 s; measured
+    /// 2.6 %) and the size within 3 % of the truth; the slow sample of the filter's own
+    /// range does not in that time (measured 6.1 %), and without a ground height the range
+    /// stays ~30 % out.
+    #[test]
+    fn the_ground_gives_the_range_of_a_car_of_unknown_size() {
+        let (direct, k_direct) = size_error_pct(0.7, true, true, 3.0, 10.0);
+        let (slow, k_slow) = size_error_pct(0.7, true, false, 3.0, 10.0);
+        let (none, _) = size_error_pct(0.7, false, true, 3.0, 10.0);
+        eprintln!("direct {direct:.2} % (k {k_direct:.3}), slow {slow:.2} % (k {k_slow:.3}), no ground {none:.2} %");
+        assert!(direct < 4.0 && (k_direct / 0.7 - 1.0).abs() < 0.03, "direct {direct} k {k_direct}");
+        assert!(slow > 5.0 && slow > 1.5 * direct, "slow {slow} direct {direct}");
+        assert!(none > 20.0, "{none}");
+    }
 
     fn warmed(n: usize) -> (TargetEstimator, Vec<Sample>) {
         let k = Intrinsics::default();
