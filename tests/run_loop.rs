@@ -223,16 +223,23 @@ async fn detections_track_then_coast_then_hold() {
     drop(sender);
     fake.wait_until(T, "lost", |s| statustexts(s).iter().any(|t| t.contains("lost"))).await;
     let lost = Instant::now();
-    fake.wait_until(T, "setpoints while lost", |s| setpoints_after(s, lost) >= 10).await;
+    // While lost: the zero-velocity hold, slewed down by the envelope from whatever the
+    // vehicle was doing when the target was lost (through the coast it stands back as the
+    // prediction's uncertainty grows, so it may be moving).
+    let zero = |sp: &[f32; 4]| sp.iter().all(|v| v.abs() < 1e-3);
+    fake.wait_until(T, "the zero-velocity hold", |s| velocity_setpoints_after(s, lost).last().is_some_and(zero)).await;
     let summary = run.shutdown().await.unwrap();
     fake.with(|s| {
         let texts = statustexts(s);
         let pos = |w: &str| texts.iter().position(|t| t.contains(w)).unwrap_or_else(|| panic!("no {w:?} in {texts:?}"));
         assert!(pos("tracking") < pos("coasting") && pos("coasting") < pos("lost"), "{texts:?}");
-        // While lost: the zero-velocity hold (slewed down by the envelope, so the last ones).
-        let last = s.received.iter().rev().find(|r| is_setpoint(&r.msg)).unwrap();
-        let MavMessage::SET_POSITION_TARGET_LOCAL_NED(p) = &last.msg else { unreachable!() };
-        assert!(p.vx.abs() < 1e-3 && p.vy.abs() < 1e-3 && p.vz.abs() < 1e-3 && p.yaw_rate.abs() < 1e-3, "{p:?}");
+        // From the loss on, the speed only falls (a slew down, never a new command), and the
+        // hold, once reached, is kept.
+        let after = velocity_setpoints_after(s, lost + Duration::from_millis(35));
+        let speed = |sp: &[f32; 4]| sp[..3].iter().map(|v| v * v).sum::<f32>().sqrt();
+        assert!(after.windows(2).all(|w| speed(&w[1]) <= speed(&w[0]) + 1e-4), "{after:?}");
+        let first_zero = after.iter().position(zero).expect("the hold");
+        assert!(after[first_zero..].iter().all(zero), "{after:?}");
     });
     assert!(summary.boxes_fused >= 40, "{summary:?}");
     assert!(summary.latency.count() >= 20, "boxes act at once: {summary:?}");
