@@ -86,7 +86,7 @@ pub fn posterior(c: &Probabilities, log_likelihood: &[f64; N_MODELS]) -> Option<
 /// Step 4 (and the mixing of step 1): the Gaussian with the mixture's mean and covariance,
 /// `x = Σ w_j x_j`, `P = Σ w_j (P_j + (x_j − x)(x_j − x)ᵀ)`, for weights summing to one.
 pub fn combine<const N: usize>(beliefs: &[Belief<N>; N_MODELS], w: &[f64; N_MODELS]) -> Belief<N> {
-    let x: SVector<f64, N> = (0..N_MODELS).fold(SVector::zeros(), |acc, j| acc + beliefs[j].x * w[j]);
+    let x = mean(beliefs, w);
     let P: SMatrix<f64, N, N> = (0..N_MODELS).fold(SMatrix::zeros(), |acc, j| {
         let d = beliefs[j].x - x;
         acc + (beliefs[j].P + d * d.transpose()) * w[j]
@@ -94,22 +94,15 @@ pub fn combine<const N: usize>(beliefs: &[Belief<N>; N_MODELS], w: &[f64; N_MODE
     Belief { x, P: 0.5 * (P + P.transpose()) }
 }
 
-/// The mixture of the models' predicted measurements: mean and spread (without noise), in
-/// the same moment-matched form as `combine`.
-pub fn combine_measurements<const M: usize>(z: &[SVector<f64, M>; N_MODELS], Pzz: &[SMatrix<f64, M, M>; N_MODELS], w: &Probabilities) -> (SVector<f64, M>, SMatrix<f64, M, M>) {
-    let zbar: SVector<f64, M> = (0..N_MODELS).fold(SVector::zeros(), |acc, j| acc + z[j] * w[j]);
-    let P: SMatrix<f64, M, M> = (0..N_MODELS).fold(SMatrix::zeros(), |acc, j| {
-        let d = z[j] - zbar;
-        acc + (Pzz[j] + d * d.transpose()) * w[j]
-    });
-    (zbar, 0.5 * (P + P.transpose()))
+/// The mixture's mean alone, `Σ w_j x_j`.
+pub fn mean<const N: usize>(beliefs: &[Belief<N>; N_MODELS], w: &[f64; N_MODELS]) -> SVector<f64, N> {
+    (0..N_MODELS).fold(SVector::zeros(), |acc, j| acc + beliefs[j].x * w[j])
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
     use nalgebra::{Matrix2, Vector2 as V2};
-
 
     fn b(x: [f64; 2], p: f64) -> Belief<2> {
         Belief { x: V2::from(x), P: Matrix2::identity() * p }

@@ -805,8 +805,9 @@ impl TargetEstimator {
         let (x_pred, mp) = if n == 1 {
             (preds[0].belief.x, mps[0])
         } else {
-            let x = imm::combine(&[preds[0].belief, preds[1].belief], &c).x;
-            let (z, Pzz) = imm::combine_measurements(&[mps[0].z, mps[1].z], &[mps[0].Pzz, mps[1].Pzz], &c);
+            let x = imm::mean(&[preds[0].belief, preds[1].belief], &c);
+            // A predicted measurement's mean and spread mix as a belief's do.
+            let Belief { x: z, P: Pzz } = imm::combine(&[Belief { x: mps[0].z, P: mps[0].Pzz }, Belief { x: mps[1].z, P: mps[1].Pzz }], &c);
             let Pxz = (0..n).fold(SMatrix::zeros(), |acc, j| acc + (mps[j].Pxz + (preds[j].belief.x - x) * (mps[j].z - z).transpose()) * c[j]);
             (x, MeasurementPrediction { z, Pzz, Pxz, jittered: mps[0].jittered || mps[1].jittered })
         };
