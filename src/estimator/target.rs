@@ -276,6 +276,11 @@ pub struct MeasurementContext {
     pub area: AreaMeasurement,
     pub x3_min_per_m: f64,
     pub shape: ShapeGeometry,
+    /// Where the box model's box is clipped, `[u_min, u_max, v_min, v_max]` (real camera,
+    /// normalised; infinite on a side that is not): the image's edge on the sides where the
+    /// measured box touches it (`BoxMeasurement::clip_nc`), since a detector reports only the
+    /// visible part of a target that overflows the image.
+    pub clip_nc: [f64; 4],
 }
 
 /// The target's shape as the measurement model sees it at one instant.
@@ -340,7 +345,7 @@ impl MeasurementContext {
             ShapeGeometry::Box { corners_e_m, R_ce } => {
                 let x3g = self.guarded_x3(x3.abs());
                 let p = Vector3::new(x1, x2, 1.0) / x3g;
-                let [umin, umax, vmin, vmax] = real_camera_bounds(&p, &corners_e_m, &R_ce);
+                let [umin, umax, vmin, vmax] = self.clipped_to_image(real_camera_bounds(&p, &corners_e_m, &R_ce));
                 // Mapped into `e` like a measured box: centre through the rotation, area by
                 // the homography's Jacobian 1/q3³ (geometry::rotate_feature).
                 let q = R_ce.transpose() * Vector3::new(0.5 * (umin + umax), 0.5 * (vmin + vmax), 1.0);
@@ -354,6 +359,23 @@ impl MeasurementContext {
                 Vector3::new(self.fx * q.x / q3 + self.cu, self.fy * q.y / q3 + self.cv, a)
             }
         }
+    }
+
+    /// This context with the box model's box clipped where `m`'s box is.
+    pub fn clipped_like(mut self, m: &BoxMeasurement) -> Self {
+        self.clip_nc = m.clip_nc;
+        self
+    }
+
+    /// `[u_min, u_max, v_min, v_max]` clipped at `clip_nc`: what a detector reports of a
+    /// target that overflows the image. Without it a clipped box reads as a smaller, farther
+    /// target off to the side, and a large or close target drags the estimate away. Only the
+    /// sides the measured box is clipped on are clipped: elsewhere a prediction beyond the
+    /// edge keeps its gradient (clipping it would shrink the predicted spread exactly when
+    /// the prediction is poor, after a blackout).
+    fn clipped_to_image(&self, b: [f64; 4]) -> [f64; 4] {
+        let [u0, u1, v0, v1] = self.clip_nc;
+        [b[0].max(u0).min(u1), b[1].min(u1).max(u0), b[2].max(v0).min(v1), b[3].min(v1).max(v0)]
     }
 
     /// `ln(width/height)` of the box the real camera sees for the box model (`None` for
@@ -475,6 +497,18 @@ pub struct BoxMeasurement {
     /// The ray (e axes, unnormalised) through the box's bottom edge at its centre column, if
     /// the bottom edge is clear of the image's edge: the ground row's measurement.
     pub bottom_ray_e: Option<Vector3<f64>>,
+    /// The image's edge (real camera, normalised) on each side `[u_min, u_max, v_min,
+    /// v_max]` the box touches, infinite on the others (`UNCLIPPED` for a box clear of
+    /// them): the box model is clipped there too (`MeasurementContext::clipped_like`).
+    pub clip_nc: [f64; 4],
+}
+
+impl BoxMeasurement {
+    /// Whether the box touches an edge of the image (its shape and size are then partly
+    /// the image's).
+    pub fn is_clipped(&self) -> bool {
+        self.clip_nc != UNCLIPPED
+    }
 }
 
 /// Largest roll (rad) at which a box is de-rolled: beyond it the inversion below becomes
@@ -549,6 +583,9 @@ pub fn features_of_point(p_e: &Vector3<f64>) -> Vector3<f64> {
     Vector3::new(p_e.x / p_e.z, p_e.y / p_e.z, 1.0 / p_e.z)
 }
 
+/// `MeasurementContext::clip_nc` of a box clear of the image's edges.
+pub const UNCLIPPED: [f64; 4] = [f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY];
+
 /// A measurement context for `intrinsics`.
 pub fn context(
     intrinsics: &Intrinsics,
@@ -566,6 +603,7 @@ pub fn context(
         area,
         x3_min_per_m,
         shape,
+        clip_nc: UNCLIPPED,
     }
 }
 
@@ -581,7 +619,7 @@ mod tests {
         x[X2] = -0.05;
         x[X3] = 0.2;
         let b = ctx.box_rows(&x);
-        let m = BoxMeasurement { z: b, r_diag: Vector3::repeat(1.0), area_px2: b.z, aspect_ln: None, bottom_ray_e: None };
+        let m = BoxMeasurement { z: b, r_diag: Vector3::repeat(1.0), area_px2: b.z, aspect_ln: None, bottom_ray_e: None, clip_nc: UNCLIPPED };
         let f = initial_features(&ctx, &m, 6.9);
         assert!((f - Vector3::new(0.1, -0.05, 0.2)).norm() < 1e-12);
     }
@@ -597,7 +635,7 @@ mod tests {
         x[X2] = 0.12;
         x[X3] = 1.0 / 9.0;
         let b = ctx.box_rows(&x);
-        let m = BoxMeasurement { z: b, r_diag: Vector3::repeat(1.0), area_px2: b.z * b.z, aspect_ln: None, bottom_ray_e: None };
+        let m = BoxMeasurement { z: b, r_diag: Vector3::repeat(1.0), area_px2: b.z * b.z, aspect_ln: None, bottom_ray_e: None, clip_nc: UNCLIPPED };
         let f = initial_features(&ctx, &m, target.side_area_m2());
         assert!((f - Vector3::new(0.08, 0.12, 1.0 / 9.0)).norm() < 1e-6, "{f}");
     }

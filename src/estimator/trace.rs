@@ -163,7 +163,7 @@ pub fn record_replay(
     let t = &cfg.target;
     let flag = |b: bool| if b { 1.0 } else { 0.0 };
     let r = &cfg.adaptive_r;
-    let params: [(&str, f64); 37] = [
+    let params: [(&str, f64); 39] = [
         ("alpha", cfg.sigma.alpha),
         ("beta", cfg.sigma.beta),
         ("kappa", cfg.sigma.kappa),
@@ -171,6 +171,8 @@ pub fn record_replay(
         ("fy", k.fy),
         ("cu", k.cu),
         ("cv", k.cv),
+        ("width_px", k.width_px as f64),
+        ("height_px", k.height_px as f64),
         ("level_frame", flag(cfg.frame == Frame::Level)),
         ("box_shape", flag(t.shape == Shape::Box)),
         ("length_m", t.length_m),

@@ -18,7 +18,7 @@ use super::config::{AreaMeasurement, AreaNoise, EstimatorConfig, ProcessNoise, Q
 use super::idx::{POS, VEL, X1, X2, X3};
 use super::target::{
     context, derolled_extents, image_roll_rad, initial_features, position_jacobian, BoxMeasurement, CameraMotion,
-    features_of_point, FullMeasurement, GroundRow, MeasurementContext, ShapeGeometry, TargetProcess, BOX_IDX, RC_IDX, Z_ROWS,
+    features_of_point, FullMeasurement, GroundRow, MeasurementContext, ShapeGeometry, TargetProcess, BOX_IDX, RC_IDX, UNCLIPPED, Z_ROWS,
 };
 use super::ukf::{Belief, MeasurementPrediction, Prediction, Ukf, UkfError};
 use super::{Estimate, StateCovariance, StateVector, N_SIGMA, N_X};
@@ -481,8 +481,8 @@ impl TargetEstimator {
             let sigma = self.heading_std_rad(track);
             if sigma > 0.0 {
                 const D: f64 = 0.01;
-                let hp = self.context(pose, track.heading_rad + D).box_rows(x);
-                let hm = self.context(pose, track.heading_rad - D).box_rows(x);
+                let hp = self.context(pose, track.heading_rad + D).clipped_like(m).box_rows(x);
+                let hm = self.context(pose, track.heading_rad - D).clipped_like(m).box_rows(x);
                 let J = (hp - hm) / (2.0 * D);
                 if J.iter().all(|v| v.is_finite()) {
                     R += J * J.transpose() * (sigma * sigma);
@@ -525,7 +525,8 @@ impl TargetEstimator {
         let g = self.ground_d_m?;
         let z_c = pose.kin.r_c_ned_m.z;
         let h_cam = g - z_c;
-        if !(h_cam >= self.cfg.size.min_height_m) {
+        // A clipped box's area is partly the image's.
+        if !(h_cam >= self.cfg.size.min_height_m) || m.is_clipped() {
             return None;
         }
         let ctx = self.context(pose, t.heading_rad);
@@ -655,21 +656,22 @@ impl TargetEstimator {
             AreaMeasurement::Area => (g.area_px2, var_area),
             AreaMeasurement::Sqrt => (g.area_px2.sqrt(), var_area / (4.0 * g.area_px2)),
         };
+        let clip_nc = self.clip_sides(b);
         let m = BoxMeasurement {
             z: Vector3::new(u, v, z3),
             r_diag: Vector3::new(self.cfg.r_diag[0] * centre_scale, self.cfg.r_diag[1] * centre_scale, r3),
             area_px2: g.area_px2,
-            aspect_ln: self.measured_aspect(b, edge_var_px2),
-            bottom_ray_e: self.bottom_ray(b, &R_ec),
+            aspect_ln: Self::measured_aspect(b, &clip_nc, edge_var_px2),
+            bottom_ray_e: (clip_nc[3] == f64::INFINITY).then(|| self.bottom_ray(b, &R_ec)),
+            clip_nc,
         };
         (m.z.iter().chain(m.r_diag.iter()).all(|v| v.is_finite()) && r3 > 0.0).then_some(m)
     }
 
-    /// The ray (e axes) through the box's bottom edge at its centre column, unless the
-    /// bottom edge touches the image's edge (then it is the image's, not the target's).
-    fn bottom_ray(&self, b: &BoxPx, R_ec: &Rotation3<f64>) -> Option<Vector3<f64>> {
+    /// The ray (e axes) through the box's bottom edge at its centre column.
+    fn bottom_ray(&self, b: &BoxPx, R_ec: &Rotation3<f64>) -> Vector3<f64> {
         let k = &self.intrinsics;
-        (b.y1 < k.height_px as f64 - ASPECT_EDGE_MARGIN_PX).then(|| R_ec * Vector3::new((b.centre_u() - k.cu) / k.fx, (b.y1 - k.cv) / k.fy, 1.0))
+        R_ec * Vector3::new((b.centre_u() - k.cu) / k.fx, (b.y1 - k.cv) / k.fy, 1.0)
     }
 
     /// The ground row's measurement for a box (`GroundObs`), if the feature is on, the box
@@ -740,14 +742,24 @@ impl TargetEstimator {
     /// `ln(w/h)` of a detector's box and its variance (each edge independent with variance
     /// `edge_var_px2`), unless the box touches the image's edge (then its shape is the
     /// image's) or is a few pixels across.
-    fn measured_aspect(&self, b: &BoxPx, edge_var_px2: f64) -> Option<(f64, f64)> {
-        let k = &self.intrinsics;
-        let clear = b.x0 > ASPECT_EDGE_MARGIN_PX
-            && b.y0 > ASPECT_EDGE_MARGIN_PX
-            && b.x1 < k.width_px as f64 - ASPECT_EDGE_MARGIN_PX
-            && b.y1 < k.height_px as f64 - ASPECT_EDGE_MARGIN_PX;
+    fn measured_aspect(b: &BoxPx, clip_nc: &[f64; 4], edge_var_px2: f64) -> Option<(f64, f64)> {
         let (w, h) = (b.width_px(), b.height_px());
-        (clear && w > ASPECT_MIN_SIZE_PX && h > ASPECT_MIN_SIZE_PX).then(|| ((w / h).ln(), 2.0 * edge_var_px2 * (1.0 / (w * w) + 1.0 / (h * h))))
+        (*clip_nc == UNCLIPPED && w > ASPECT_MIN_SIZE_PX && h > ASPECT_MIN_SIZE_PX).then(|| ((w / h).ln(), 2.0 * edge_var_px2 * (1.0 / (w * w) + 1.0 / (h * h))))
+    }
+
+    /// The image's edge (normalised) on each side of `b` within `ASPECT_EDGE_MARGIN_PX` of
+    /// it, infinite on the others (`BoxMeasurement::clip_nc`).
+    fn clip_sides(&self, b: &BoxPx) -> [f64; 4] {
+        let k = &self.intrinsics;
+        let (w, h) = (k.width_px as f64, k.height_px as f64);
+        let m = ASPECT_EDGE_MARGIN_PX;
+        let (l, r, t, bo) = (b.x0 <= m, b.x1 >= w - m, b.y0 <= m, b.y1 >= h - m);
+        [
+            if l { -k.cu / k.fx } else { f64::NEG_INFINITY },
+            if r { (w - k.cu) / k.fx } else { f64::INFINITY },
+            if t { -k.cv / k.fy } else { f64::NEG_INFINITY },
+            if bo { (h - k.cv) / k.fy } else { f64::INFINITY },
+        ]
     }
 
     fn context(&self, pose: &Pose, heading_rad: f64) -> MeasurementContext {
@@ -858,6 +870,7 @@ impl TargetEstimator {
         let dt = pose.t_s - track.pose.t_s;
         let q = self.adaptive.status();
         let ctx = self.context(pose, track.heading_rad);
+        let ctx = meas.map_or(ctx, |m| ctx.clipped_like(m));
         let bank = self.predict_bank(track, pose, &q.q_diag, &ctx)?;
         let n = bank.n;
         let jitters = (0..n).map(|j| bank.preds[j].jittered as u64 + bank.mps[j].jittered as u64).sum::<u64>();
@@ -1397,6 +1410,47 @@ mod tests {
         assert!(direct < 4.0 && (k_direct / 0.7 - 1.0).abs() < 0.03, "direct {direct} k {k_direct}");
         assert!(slow > 5.0 && slow > 1.5 * direct, "slow {slow} direct {direct}");
         assert!(none > 20.0, "{none}");
+    }
+
+    /// The mean position error (% of range) over the last half of the synthetic stream of
+    /// the box target with every box cut at the column `edge_px`, by an estimator that
+    /// knows the image ends there (`knows_edge`) or takes it to be the default's width.
+    fn clipped_error_pct(edge_px: f64, knows_edge: bool) -> f64 {
+        let k = Intrinsics::default();
+        let target = EstimatorConfig::default().target;
+        let s = stream(&SyntheticConfig { steps: 500, dropout_prob: 0.0, target, ..SyntheticConfig::default() }, &k, &CameraMount::default());
+        let k_est = if knows_edge { Intrinsics { width_px: edge_px as u32, ..k } } else { k };
+        let mut est = TargetEstimator::new(EstimatorConfig::default(), k_est, CameraMount::default()).unwrap();
+        let (mut sum, mut n) = (0.0, 0);
+        for (i, x) in s.iter().enumerate() {
+            let b = x.bbox.map(|b| BoxPx { x1: b.x1.min(edge_px), ..b }).filter(|b| b.is_well_formed());
+            est.step(x.t_s, &x.vehicle, b.as_ref()).unwrap();
+            if let (Some(e), true) = (est.estimate(), i >= s.len() / 2) {
+                sum += 100.0 * (e.r_q_ned_m - x.target_centre_ned_m).norm() / e.range_m.max(1e-3);
+                n += 1;
+            }
+        }
+        sum / n.max(1) as f64
+    }
+
+    /// A target that overflows the image's edge: the detector reports the visible part, and
+    /// the box model clipped on that side predicts the same, so the position stays right
+    /// (measured 0.55 % of range). Read as a whole box, the cut box is a smaller target
+    /// farther off to the side (measured 32 %).
+    #[test]
+    fn a_box_cut_by_the_image_edge_is_measured_as_the_visible_part() {
+        let k = Intrinsics::default();
+        let target = EstimatorConfig::default().target;
+        let s = stream(&SyntheticConfig { steps: 500, dropout_prob: 0.0, target, ..SyntheticConfig::default() }, &k, &CameraMount::default());
+        // The column that cuts the box at 60 % of its width, on average.
+        let boxes: Vec<BoxPx> = s.iter().filter_map(|x| x.bbox).collect();
+        let edge = boxes.iter().map(|b| b.x0 + 0.6 * b.width_px()).sum::<f64>() / boxes.len() as f64;
+        let cut = boxes.iter().filter(|b| b.x1 > edge).count();
+        assert!(cut > boxes.len() * 9 / 10, "{cut} of {} boxes cut", boxes.len());
+        let (knows, blind) = (clipped_error_pct(edge.round(), true), clipped_error_pct(edge.round(), false));
+        eprintln!("edge at {edge:.0} px: {knows:.2} % knowing the edge, {blind:.2} % not");
+        assert!(knows < 3.0, "{knows}");
+        assert!(blind > 3.0 * knows, "{blind} against {knows}");
     }
 
     fn warmed(n: usize) -> (TargetEstimator, Vec<Sample>) {

@@ -83,6 +83,9 @@ from filterpy_ukf import fx, stages  # noqa: E402  (the process model from DESIG
 NAN = float("nan")
 HEADING_STEP_RAD = 0.01
 MIN_CORNER_DEPTH_M = 0.05
+# A box side this close to the image's edge (px) is clipped there (tracker.rs).
+EDGE_MARGIN_PX = 1.0
+UNCLIPPED = (-math.inf, math.inf, -math.inf, math.inf)
 MAX_DEROLL_RAD = 0.5
 NIS_RATIO_CAP = 10.0
 
@@ -161,6 +164,9 @@ class Model:
         self.dims = np.array([c["length_m"], c["width_m"], c["height_m"]])
         self.k_flat = c["length_m"] * c["height_m"] * self.fx * self.fy
         self.rdiag = rdiag
+        # Where the box model's box is clipped (normalised real camera): the image's edge on
+        # the sides the measured box touches (set by `measured_box`, per step).
+        self.clip = UNCLIPPED
         # 8 corners of the box in target axes (length, width, down).
         self.corners_t = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]) * 0.5 * self.dims
 
@@ -168,6 +174,13 @@ class Model:
     def measured_box(self, b, R_ec, sigma_px):
         """The detector's box (real camera px) as the filter measures it in e: (z, r_diag)."""
         c = self.c
+        W, H, m = c["width_px"], c["height_px"], EDGE_MARGIN_PX
+        self.clip = (
+            -self.cu / self.fx if b[0] <= m else -math.inf,
+            (W - self.cu) / self.fx if b[2] >= W - m else math.inf,
+            -self.cv / self.fy if b[1] <= m else -math.inf,
+            (H - self.cv) / self.fy if b[3] >= H - m else math.inf,
+        )
         w, h = b[2] - b[0], b[3] - b[1]
         xn = (0.5 * (b[0] + b[2]) - self.cu) / self.fx
         yn = (0.5 * (b[1] + b[3]) - self.cv) / self.fy
@@ -209,6 +222,10 @@ class Model:
         depth = np.maximum(q[:, 2], MIN_CORNER_DEPTH_M)
         u, v = q[:, 0] / depth, q[:, 1] / depth
         u0, u1, v0, v1 = u.min(), u.max(), v.min(), v.max()
+        # A detector reports the visible part of a target that overflows the image.
+        a0, a1, b0, b1 = self.clip
+        u0, u1 = min(max(u0, a0), a1), max(min(u1, a1), a0)
+        v0, v1 = min(max(v0, b0), b1), max(min(v1, b1), b0)
         c = R_ec @ np.array([0.5 * (u0 + u1), 0.5 * (v0 + v1), 1.0])
         q3 = max(c[2], 1e-6)
         area = self.fx * self.fy * (u1 - u0) * (v1 - v0) / q3 ** 3
@@ -333,6 +350,7 @@ class Replay:
         R1, rc, R_ec = s[16:25].reshape(3, 3), s[25:28], s[28:37].reshape(3, 3)
         heading, heading_std = s[37], s[38]
         self.t += dt
+        model.clip = UNCLIPPED
         meas = model.measured_box(s[40:44], R_ec, self.noise.sigma()) if int(s[39]) == 1 else None
         if meas is not None:
             self.noise.push(self.t, *meas[3], R1, model.fx, model.fy)
