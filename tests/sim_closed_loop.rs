@@ -129,6 +129,33 @@ fn paper_filter_is_consistent() {
     }
 }
 
+/// The manoeuvre model's floor (`manoeuvre.accel_floor_rel`): on `brake` with a detector
+/// four times quieter than the configured 2 px, the adaptive Q learns a near-zero
+/// acceleration while the car cruises, and a manoeuvre model only `accel_scale` times that
+/// could not follow the 3 m/s² brake at 17 s: its boxes were rejected, the track reset, and
+/// the reset kept the cruising velocity. With the floor at the prior's ×4 the brake is
+/// followed without a reset. Measured (seed 1, 20 s): 0 resets and velocity RMSE 0.15 m/s
+/// over 17–20 s; with the floor off, 11 resets and 3.2 m/s.
+#[test]
+fn a_brake_seen_at_half_a_pixel_is_followed_without_a_reset() {
+    let run_with = |floor: Option<f64>| {
+        let mut s = scenario("brake", 20.0);
+        s.detector.edge_noise_px = 0.5;
+        if let Some(f) = floor {
+            s.estimator.manoeuvre.accel_floor_rel = f;
+        }
+        let out = sim(&s, Variant::default());
+        let errs: Vec<f64> = out.samples.iter().filter(|s| s.t_s >= 17.0).filter_map(|s| s.vel_err_mps()).collect();
+        assert!(errs.len() > 100, "tracking through the brake ({} samples)", errs.len());
+        (out.metrics.estimator_resets, (errs.iter().map(|e| e * e).sum::<f64>() / errs.len() as f64).sqrt())
+    };
+    let (resets, vel) = run_with(None);
+    let (resets_off, vel_off) = run_with(Some(0.0));
+    eprintln!("floor: {resets} resets, {vel:.3} m/s; off: {resets_off} resets, {vel_off:.3} m/s");
+    assert!(resets == 0 && vel < 0.3, "with the floor: {resets} resets, {vel} m/s");
+    assert!(resets_off > 0 && vel_off > 3.0 * vel, "without it: {resets_off} resets, {vel_off} m/s");
+}
+
 /// The manoeuvre model (`estimator::imm`, issue 9): on `brake`, while the car cruises at a
 /// steady 4 m/s (12–17 s) the quiet model explains the boxes, and within a second of the
 /// 3 m/s² brake that starts at 17 s the manoeuvre model takes over. Measured (seed 1): mean

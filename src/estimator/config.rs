@@ -33,11 +33,16 @@ pub struct ManoeuvreConfig {
     /// adaptive Q's, which both share): its spectral density, so `√accel_scale` times the
     /// acceleration.
     pub accel_scale: f64,
+    /// The manoeuvre model's white acceleration is at least this times the prior's
+    /// (`q0_diag`'s velocity rows), whatever the adaptive Q has learnt of the quiet model:
+    /// a quiet cruise teaches the adaptive Q a near-zero acceleration — the less detector
+    /// noise, the nearer zero — and `accel_scale` times that cannot follow a brake.
+    pub accel_floor_rel: f64,
 }
 
 impl Default for ManoeuvreConfig {
     fn default() -> Self {
-        Self { enabled: true, sojourn_s: [8.0, 4.0], accel_scale: 4.0 }
+        Self { enabled: true, sojourn_s: [8.0, 4.0], accel_scale: 4.0, accel_floor_rel: 4.0 }
     }
 }
 
@@ -47,6 +52,7 @@ impl Validate for ManoeuvreConfig {
             errors.check(ConfigError::in_range(key, &format!("sojourn_s[{i}]"), *s, 0.01, 1e6));
         }
         errors.check(ConfigError::in_range(key, "accel_scale", self.accel_scale, 1.0, 1e4));
+        errors.check(ConfigError::in_range(key, "accel_floor_rel", self.accel_floor_rel, 0.0, 1e4));
     }
 }
 

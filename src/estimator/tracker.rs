@@ -779,19 +779,27 @@ impl TargetEstimator {
         CameraMotion { R_ne0: prev.kin.R_ne, w_e_radps, v_c_ned_mps }
     }
 
-    /// Predicts `belief` over `dt` (a zero interval predicts nothing) with the target's
-    /// acceleration noise scaled by `accel_scale`.
-    fn predict(&self, belief: &Belief<N_X>, motion: &CameraMotion, dt: f64, q_ref: &StateVector, accel_scale: f64) -> Result<Prediction<N_X>, UkfError> {
+    /// Predicts `belief` over `dt` (a zero interval predicts nothing) with the process noise
+    /// `q` (per reference step).
+    fn predict(&self, belief: &Belief<N_X>, motion: &CameraMotion, dt: f64, q: &StateVector) -> Result<Prediction<N_X>, UkfError> {
         if !(dt > 0.0) {
             return Ok(Prediction { belief: *belief, spread: belief.P, jittered: false });
         }
         let f = TargetProcess::new(motion, dt);
-        let mut q = *q_ref;
-        if accel_scale != 1.0 {
-            q.fixed_rows_mut::<3>(VEL).scale_mut(accel_scale);
-        }
-        let Q = self.process_noise(&belief.x, motion.R_ne0.matrix(), &q, dt);
+        let Q = self.process_noise(&belief.x, motion.R_ne0.matrix(), q, dt);
         self.ukf.predict(belief, &f, &Q)
+    }
+
+    /// The manoeuvre model's process noise from the quiet model's `q_ref`: the velocity rows
+    /// (the white acceleration) `accel_scale` times stronger, and at least `accel_floor_rel`
+    /// times the prior's.
+    fn manoeuvre_q(&self, q_ref: &StateVector) -> StateVector {
+        let m = &self.cfg.manoeuvre;
+        let mut q = *q_ref;
+        for i in VEL..VEL + 3 {
+            q[i] = (q[i] * m.accel_scale).max(self.cfg.q0_diag[i] * m.accel_floor_rel);
+        }
+        q
     }
 
     /// Every model's prediction of the track to `pose` and its measurement, from the mixed
@@ -810,8 +818,8 @@ impl TargetEstimator {
         let mut preds = [Prediction { belief: track.belief, spread: track.belief.P, jittered: false }; N_MODELS];
         let mut mps = [MeasurementPrediction { z: SVector::zeros(), Pzz: SMatrix::zeros(), Pxz: SMatrix::zeros(), jittered: false }; N_MODELS];
         for j in 0..n {
-            let scale = if j == MANOEUVRE { m.accel_scale } else { 1.0 };
-            preds[j] = self.predict(&starts[j], &motion, dt, q_ref, scale)?;
+            let q = if j == MANOEUVRE { self.manoeuvre_q(q_ref) } else { *q_ref };
+            preds[j] = self.predict(&starts[j], &motion, dt, &q)?;
             mps[j] = self.ukf.predict_measurement(&preds[j].belief, &FullMeasurement(ctx))?;
         }
         let (x_pred, mp) = if n == 1 {
