@@ -65,6 +65,7 @@ fn true_estimate(t_s: f64, r_c: &Vector3<f64>, yaw_rad: f64, r_q: &Vector3<f64>,
         range_m: p_e.norm(),
         q_diag: StateVector::zeros(),
         p_manoeuvre: None,
+        P_size_pos_m2: nalgebra::Matrix3::zeros(),
     }
 }
 

@@ -58,6 +58,7 @@ fn estimate() -> Estimate {
         range_m: 10.2,
         q_diag: StateVector::zeros(),
         p_manoeuvre: None,
+        P_size_pos_m2: nalgebra::Matrix3::zeros(),
     }
 }
 

@@ -460,6 +460,7 @@ mod tests {
             range_m: p_e.norm(),
             q_diag: crate::estimator::StateVector::zeros(),
             p_manoeuvre: None,
+            P_size_pos_m2: nalgebra::Matrix3::zeros(),
         }
     }
 

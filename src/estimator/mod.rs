@@ -45,7 +45,7 @@ pub mod trace;
 pub mod tracker;
 pub mod ukf;
 
-use nalgebra::{Rotation3, SMatrix, SVector, Vector3};
+use nalgebra::{Matrix3, Rotation3, SMatrix, SVector, Vector3};
 
 use crate::geometry::Frame;
 
@@ -99,4 +99,19 @@ pub struct Estimate {
     pub q_diag: StateVector,
     /// The manoeuvre model's probability (`imm.rs`; `None` without `[estimator.manoeuvre]`).
     pub p_manoeuvre: Option<f64>,
+    /// What the size estimate's uncertainty adds to the position's covariance (NED, m²), not
+    /// in `P` (the filter's, given the size): the range scales with the size, so a relative
+    /// size error σ_k moves the target along the camera → target vector `r` by σ_k |r|, and
+    /// this is `σ_k² r rᵀ` (σ_k the prior's until the ground has measured the size; zero for
+    /// the flat model or with `[estimator.size]` off, where the size is taken as known).
+    /// `position_covariance` is the sum; the consistency of the estimate (NEES) is judged on
+    /// it. The controller's stand-off reads `P` alone (docs/controller.md).
+    pub P_size_pos_m2: Matrix3<f64>,
+}
+
+impl Estimate {
+    /// The position's whole covariance (NED, m²): the filter's and the size's.
+    pub fn position_covariance(&self) -> Matrix3<f64> {
+        self.P.fixed_view::<3, 3>(idx::POS, idx::POS) + self.P_size_pos_m2
+    }
 }

@@ -578,6 +578,12 @@ impl TargetEstimator {
             }
         };
         let P = t.belief.P;
+        let P_size_pos_m2 = if self.cfg.target.shape == Shape::Box && self.cfg.size.enabled {
+            let r = r_ref - r_c;
+            r * r.transpose() * self.size.std_rel().powi(2)
+        } else {
+            Matrix3::zeros()
+        };
         Some(Estimate {
             t_s: t.pose.t_s,
             frame: self.cfg.frame,
@@ -591,6 +597,7 @@ impl TargetEstimator {
             range_m: (r_q_ned_m - r_c).norm(),
             q_diag: t.q_diag,
             p_manoeuvre: t.models.map(|m| m.mu[MANOEUVRE]),
+            P_size_pos_m2,
         })
     }
 
@@ -1418,6 +1425,45 @@ mod tests {
         assert!(direct < 4.0 && (k_direct / 0.7 - 1.0).abs() < 0.03, "direct {direct} k {k_direct}");
         assert!(slow > 5.0 && slow > 1.5 * direct, "slow {slow} direct {direct}");
         assert!(none > 20.0, "{none}");
+    }
+
+    /// Over the last half of a 10-s stream of a car `scale` times the one the estimator is
+    /// told, with no ground height to measure it: the mean squared position error along the
+    /// camera → target line in units of the variance there, judged on the filter's `P` alone
+    /// and on `position_covariance` (the size's share added).
+    fn size_normalised_error(scale: f64) -> (f64, f64) {
+        let k = Intrinsics::default();
+        let told = TargetConfig { shape: Shape::Box, ..TargetConfig::default() };
+        let truth = TargetConfig { length_m: told.length_m * scale, width_m: told.width_m * scale, height_m: told.height_m * scale, ..told };
+        let s = stream(&SyntheticConfig { steps: 500, dropout_prob: 0.0, edge_noise_px: 2.0, target: truth, ..SyntheticConfig::default() }, &k, &CameraMount::default());
+        let mut est = TargetEstimator::new(EstimatorConfig { target: told, ..EstimatorConfig::default() }, k, CameraMount::default()).unwrap();
+        let (mut filter, mut whole, mut n) = (0.0, 0.0, 0);
+        for (i, x) in s.iter().enumerate() {
+            est.step(x.t_s, &x.vehicle, x.bbox.as_ref()).unwrap();
+            if let (Some(e), true) = (est.estimate(), i >= s.len() / 2) {
+                let u = (e.r_q_ned_m - x.vehicle.r_ned_m).normalize();
+                let along_m2 = (e.r_q_ned_m - x.target_centre_ned_m).dot(&u).powi(2);
+                filter += along_m2 / (u.transpose() * e.P.fixed_view::<3, 3>(POS, POS) * u)[0];
+                whole += along_m2 / (u.transpose() * e.position_covariance() * u)[0];
+                n += 1;
+            }
+        }
+        (filter / n as f64, whole / n as f64)
+    }
+
+    /// A car 1.3 times the configured one, with no ground to measure it: the range is 30 %
+    /// short, which the filter, given the size, cannot know (along the line of sight its error
+    /// is thousands of its σ²), but the size's prior σ (30 %) along that line covers it
+    /// (measured 1.0). With the right size the filter is consistent on its own (measured
+    /// 0.97), and the share, the prior's 30 % that nothing has yet measured, only widens it.
+    #[test]
+    fn the_size_the_filter_is_given_is_counted_in_the_position_s_covariance() {
+        let (filter, whole) = size_normalised_error(1.3);
+        let (filter_1, whole_1) = size_normalised_error(1.0);
+        eprintln!("x1.3: {filter:.1} on P, {whole:.2} on P + size; x1.0: {filter_1:.2} / {whole_1:.3}");
+        assert!(filter > 100.0, "{filter}");
+        assert!((0.5..2.0).contains(&whole), "{whole}");
+        assert!(filter_1 < 3.0 && whole_1 <= filter_1, "{whole_1} {filter_1}");
     }
 
     /// The mean position error (% of range) over the last half of the synthetic stream of

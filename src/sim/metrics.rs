@@ -135,11 +135,16 @@ pub fn true_state(est: &Estimate, truth_centre_ned_m: &Vector3<f64>, truth_v_ned
     Some(x)
 }
 
-/// NEES `x̃ᵀ P⁻¹ x̃` of the `D` states from `start` (the matching block of `P`). `None` if the
+/// NEES `x̃ᵀ P⁻¹ x̃` of the `D` states from `start` (the matching block of `P`, the size's
+/// share of the position's included: `Estimate::position_covariance`). `None` if the
 /// block is not invertible.
 pub fn nees_block<const D: usize>(est: &Estimate, truth: &SVector<f64, 9>, start: usize) -> Option<f64> {
     let err: SVector<f64, D> = (est.x - truth).fixed_rows::<D>(start).into_owned();
-    let P: SMatrix<f64, D, D> = est.P.fixed_view::<D, D>(start, start).into_owned();
+    // The size's share of the position's covariance counts (`Estimate::P_size_pos_m2`).
+    let mut P_all = est.P;
+    let mut P_pos = P_all.fixed_view_mut::<3, 3>(idx::POS, idx::POS);
+    P_pos += est.P_size_pos_m2;
+    let P: SMatrix<f64, D, D> = P_all.fixed_view::<D, D>(start, start).into_owned();
     let chol = P.cholesky()?;
     let e = err.dot(&chol.solve(&err));
     e.is_finite().then_some(e)

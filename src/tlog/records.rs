@@ -195,12 +195,15 @@ impl Recorder {
     /// The records of one estimator step at `t_unix_us`.
     pub fn estimate(&self, t_unix_us: u64, est: &Estimate, nis: Option<f64>, code: FusionCode) -> [MavMessage; 10] {
         let sd = |i: usize| est.P[(i, i)].max(0.0).sqrt();
-        let (p, v) = (idx::POS, idx::VEL);
+        // The position's σ is the whole one, the size's share included (`Estimate::P_size_pos_m2`).
+        let P_pos = est.position_covariance();
+        let sd_pos = |i: usize| P_pos[(i, i)].max(0.0).sqrt();
+        let v = idx::VEL;
         [
             debug_vect(NAME_TGT_POS, t_unix_us, est.r_q_ned_m.x, est.r_q_ned_m.y, est.r_q_ned_m.z),
             debug_vect(NAME_TGT_VEL, t_unix_us, est.v_q_ned_mps.x, est.v_q_ned_mps.y, est.v_q_ned_mps.z),
             debug_vect(NAME_TGT_FEAT, t_unix_us, est.x[idx::X1], est.x[idx::X2], est.x[idx::X3]),
-            debug_vect(NAME_TGT_PSD, t_unix_us, sd(p), sd(p + 1), sd(p + 2)),
+            debug_vect(NAME_TGT_PSD, t_unix_us, sd_pos(0), sd_pos(1), sd_pos(2)),
             debug_vect(NAME_TGT_VSD, t_unix_us, sd(v), sd(v + 1), sd(v + 2)),
             self.named_float(t_unix_us, NAME_TGT_NIS, nis.unwrap_or(f64::NAN)),
             self.named_float(t_unix_us, NAME_TGT_RANGE, est.range_m),
@@ -358,6 +361,8 @@ mod tests {
             range_m: 20.0,
             q_diag: crate::estimator::StateVector::zeros(),
             p_manoeuvre: Some(0.25),
+            // The size's share: 5 m² along north.
+            P_size_pos_m2: nalgebra::Matrix3::from_diagonal(&Vector3::new(5.0, 0.0, 0.0)),
         };
         let rec = Recorder::new(1_000_000);
         let m = rec.estimate(3_500_000, &est, Some(2.5), FusionCode::Fused);
@@ -375,7 +380,7 @@ mod tests {
         let MavMessage::DEBUG_VECT(p) = &m[0] else { panic!() };
         assert_eq!((p.time_usec, p.x, p.y, p.z), (3_500_000, 10.0, -5.0, 0.0));
         let MavMessage::DEBUG_VECT(sd) = &m[3] else { panic!() };
-        assert_eq!((sd.x, sd.y), (2.0, 1.0));
+        assert_eq!((sd.x, sd.y), (3.0, 1.0), "the filter's 4 m² and the size's 5 m² along north");
         let MavMessage::NAMED_VALUE_FLOAT(n) = &m[5] else { panic!() };
         assert_eq!((n.value, n.time_boot_ms), (2.5, 2500));
         let MavMessage::NAMED_VALUE_FLOAT(pm) = &m[7] else { panic!() };
