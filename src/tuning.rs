@@ -61,6 +61,7 @@ pub const TUNING_KEYS: &[&str] = &[
     "estimator.target.heading_std_unknown_deg",
     "estimator.target.heading_from_aspect",
     "estimator.target.heading_rate_std_dps",
+    "estimator.target.heading_turn_radius_m",
     // The controller's gains and laws.
     "controller.gain_lambda_per_s",
     "controller.feed_forward",

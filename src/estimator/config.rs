@@ -173,11 +173,18 @@ pub struct TargetConfig {
     /// How fast the heading's belief loses what it knew (deg per √s: a random walk): a
     /// car's turn of 20 °/s is followed within about a second.
     pub heading_rate_std_dps: f64,
+    /// The least radius the target turns on (m; 0: no bound): a car's yaw rate is its speed
+    /// times its path's curvature, so a slow car turns slowly and a stopped one not at all.
+    /// The heading's random walk is at most `(speed + σ_v) / heading_turn_radius_m` per √s
+    /// (the spread of that yaw rate over one second). A target that turns on the spot is
+    /// a box seen the same way round (a pedestrian's square footprint), where the heading
+    /// matters little.
+    pub heading_turn_radius_m: f64,
 }
 
 impl Default for TargetConfig {
     fn default() -> Self {
-        Self { shape: Shape::Box, length_m: 4.6, width_m: 1.8, height_m: 1.5, heading_min_speed_mps: 0.5, heading_baseline_m: 1.5, heading_std_deg: 0.5, heading_velocity_std_deg: 3.0, heading_std_unknown_deg: 10.0, heading_from_aspect: true, heading_rate_std_dps: 20.0 }
+        Self { shape: Shape::Box, length_m: 4.6, width_m: 1.8, height_m: 1.5, heading_min_speed_mps: 0.5, heading_baseline_m: 1.5, heading_std_deg: 0.5, heading_velocity_std_deg: 3.0, heading_std_unknown_deg: 10.0, heading_from_aspect: true, heading_rate_std_dps: 20.0, heading_turn_radius_m: 5.0 }
     }
 }
 
@@ -199,6 +206,7 @@ impl Validate for TargetConfig {
         errors.check(ConfigError::in_range(key, "heading_velocity_std_deg", self.heading_velocity_std_deg, 0.0, 90.0));
         errors.check(ConfigError::in_range(key, "heading_std_unknown_deg", self.heading_std_unknown_deg, 0.0, 90.0));
         errors.check(ConfigError::in_range(key, "heading_rate_std_dps", self.heading_rate_std_dps, 0.0, 360.0));
+        errors.check(ConfigError::in_range(key, "heading_turn_radius_m", self.heading_turn_radius_m, 0.0, 1e4));
     }
 }
 

@@ -1215,12 +1215,12 @@ impl TargetEstimator {
     fn update_heading_bayes(&self, t: &mut Track, fused: Option<&BoxMeasurement>, dt_s: f64) {
         let tc = &self.cfg.target;
         let floor = tc.heading_std_deg.to_radians();
-        let mut var = t.heading_std_rad.powi(2) + tc.heading_rate_std_dps.to_radians().powi(2) * dt_s.max(0.0);
-        let mut mean = t.heading_rad;
         let x = &t.belief.x;
         let v = Vector3::new(x[VEL], x[VEL + 1], 0.0);
         let speed = v.norm();
         let sigma_v = horizontal_velocity_std(&t.belief.P);
+        let mut var = t.heading_std_rad.powi(2) + heading_walk_rad(tc, speed + sigma_v).powi(2) * dt_s.max(0.0);
+        let mut mean = t.heading_rad;
         let ray = Vector3::new(x[POS], x[POS + 1], x[POS + 2]) - t.pose.kin.r_c_ned_m;
         let los_rad = ray.y.atan2(ray.x);
         let moving = speed >= tc.heading_min_speed_mps;
@@ -1330,6 +1330,14 @@ const ASPECT_WINDOW_SIGMAS: f64 = 5.0;
 const ASPECT_EDGE_MARGIN_PX: f64 = 1.0;
 /// A box smaller than this (px) has no shape worth measuring.
 const ASPECT_MIN_SIZE_PX: f64 = 6.0;
+
+/// The heading's random walk (rad per √s) of a target moving at up to `speed_mps`: the
+/// configured one, bounded by the yaw rate of the tightest turn at that speed
+/// (`TargetConfig::heading_turn_radius_m`).
+fn heading_walk_rad(tc: &TargetConfig, speed_mps: f64) -> f64 {
+    let walk = tc.heading_rate_std_dps.to_radians();
+    if tc.heading_turn_radius_m > 0.0 { walk.min(speed_mps.max(0.0) / tc.heading_turn_radius_m) } else { walk }
+}
 
 /// `x` wrapped into `(−π/2, π/2]`: a box is the same turned by π.
 fn wrap_half_turn(x: f64) -> f64 {
@@ -1549,6 +1557,42 @@ mod tests {
                 assert!(off(&est, x) < 5.0, "{:.2} s after: {:.1}° off", (i - thrown_at) as f64 * cfg.dt_s, off(&est, x));
             }
         }
+    }
+
+    /// Over the last half of 20 s of a car standing still (2-px boxes): the RMS heading
+    /// error (deg) and the mean position error (% of range), with the heading's walk bounded
+    /// by the turning radius `radius_m` (0: unbounded).
+    fn standing_car_errors(radius_m: f64) -> (f64, f64) {
+        let k = Intrinsics::default();
+        let target = EstimatorConfig::default().target;
+        let cfg = SyntheticConfig { steps: 1000, dropout_prob: 0.0, edge_noise_px: 2.0, speed_mps: 0.0, speed_variation_mps: 0.0, target, ..SyntheticConfig::default() };
+        let s = stream(&cfg, &k, &CameraMount::default());
+        let mut est_cfg = EstimatorConfig::default();
+        est_cfg.target.heading_turn_radius_m = radius_m;
+        let mut est = TargetEstimator::new(est_cfg, k, CameraMount::default()).unwrap();
+        let (mut sq, mut pos, mut n) = (0.0, 0.0, 0);
+        for (i, x) in s.iter().enumerate() {
+            est.step(x.t_s, &x.vehicle, x.bbox.as_ref()).unwrap();
+            if let (Some(e), true) = (est.estimate(), i >= s.len() / 2) {
+                sq += wrap_half_turn(est.heading_rad().unwrap() - x.target_heading_rad).to_degrees().powi(2);
+                pos += 100.0 * (e.r_q_ned_m - x.target_centre_ned_m).norm() / e.range_m.max(1e-3);
+                n += 1;
+            }
+        }
+        ((sq / n as f64).sqrt(), pos / n as f64)
+    }
+
+    /// A standing car does not turn: with the heading's walk bounded by its speed over the
+    /// turning radius the box shape's noise no longer walks the heading about, and the
+    /// position it biases follows (measured: heading 1.7° RMS / position 0.50 % of range with
+    /// the bound, 9.4° / 2.2 % without).
+    #[test]
+    fn a_standing_car_keeps_its_heading() {
+        let (heading_bounded, pos_bounded) = standing_car_errors(EstimatorConfig::default().target.heading_turn_radius_m);
+        let (heading_free, pos_free) = standing_car_errors(0.0);
+        eprintln!("bounded: {heading_bounded:.2}° {pos_bounded:.3} %; free: {heading_free:.2}° {pos_free:.3} %");
+        assert!(heading_bounded < 0.5 * heading_free, "{heading_bounded} against {heading_free}");
+        assert!(pos_bounded < 0.5 * pos_free, "{pos_bounded} against {pos_free}");
     }
 
     fn finite(est: &TargetEstimator) -> bool {
