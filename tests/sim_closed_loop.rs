@@ -112,9 +112,11 @@ fn setpoints_are_finite_on_every_tick() {
 
 /// The filter is consistent on the paper's first 60 s (3 seeds): the world-block ANEES lies
 /// near its expectation 6 (χ²(18)/3 gives [2.74, 10.5] for a perfectly matched filter;
-/// [3, 13] is asserted: the online size scale, `estimator::size`, is not in the filter's
-/// covariance, and its ≈ 0.5 % of range costs ANEES 8.8 → 10.7 here, measured) and the box
-/// NIS averages near its dimension 3. The previous diagonal-Q filter had NIS 0.09 and ANEES
+/// [3, 13] is asserted: the estimate's covariance holds the size's share,
+/// `Estimate::P_size_pos_m2`, the prior's 30 % while the low camera cannot measure the size,
+/// which is conservative where the configured size is right — measured 3.46 — and without
+/// the share the size's ≈ 0.5 % of range cost ANEES 8.8 → 10.7) and the box NIS averages
+/// near its dimension 3. The previous diagonal-Q filter had NIS 0.09 and ANEES
 /// 20 (docs/sim.md): it fails both.
 #[test]
 fn paper_filter_is_consistent() {
