@@ -1236,10 +1236,17 @@ impl TargetEstimator {
             if wrap_half_turn(mirrored - heading_v).abs() + 2.0 * sigma_dir < wrap_half_turn(mean - heading_v).abs() {
                 mean = mirrored;
             }
-            // The velocity's direction, weighted by how well it is known.
-            let k = var / (var + sigma_dir * sigma_dir);
-            mean += k * wrap_half_turn(heading_v - mean);
-            var *= 1.0 - k;
+            // The velocity's direction, weighted by how well it is known, and gated like
+            // any measurement: a direction beyond HEADING_GATE_SIGMAS of the heading's
+            // belief is the velocity's error, not a turn (a braking car's velocity swings
+            // about while its σ says it is known; the heading cannot follow that fast).
+            let innovation = wrap_half_turn(heading_v - mean);
+            let s = var + sigma_dir * sigma_dir;
+            if innovation * innovation <= HEADING_GATE_SIGMAS * HEADING_GATE_SIGMAS * s {
+                let k = var / s;
+                mean += k * innovation;
+                var *= 1.0 - k;
+            }
             t.heading_from_velocity = true;
         }
         if let Some((a_meas, a_var)) = fused.and_then(|m| m.aspect_ln) {
@@ -1330,6 +1337,10 @@ const ASPECT_WINDOW_SIGMAS: f64 = 5.0;
 const ASPECT_EDGE_MARGIN_PX: f64 = 1.0;
 /// A box smaller than this (px) has no shape worth measuring.
 const ASPECT_MIN_SIZE_PX: f64 = 6.0;
+
+/// The gate on the velocity's direction as a measurement of the box model's heading (σ of
+/// the innovation).
+const HEADING_GATE_SIGMAS: f64 = 6.0;
 
 /// The heading's random walk (rad per √s) of a target moving at up to `speed_mps`: the
 /// configured one, bounded by the yaw rate of the tightest turn at that speed
@@ -1557,6 +1568,36 @@ mod tests {
                 assert!(off(&est, x) < 5.0, "{:.2} s after: {:.1}° off", (i - thrown_at) as f64 * cfg.dt_s, off(&est, x));
             }
         }
+    }
+
+    /// How far (deg) one step moves a heading of 90° (σ 1°) with the velocity at 1.15 m/s
+    /// (σ 0.1 m/s) pointing `dir_deg`, the target broadside to the camera, no box.
+    fn heading_moved_by_velocity(dir_deg: f64) -> f64 {
+        let (est, _) = warmed(200);
+        let mut t = est.track.unwrap();
+        let heading = 90f64.to_radians();
+        t.heading_rad = wrap_half_turn(heading);
+        t.heading_std_rad = 1f64.to_radians();
+        t.heading_from_velocity = true;
+        let r_q = t.pose.kin.r_c_ned_m + Vector3::new(10.0, 0.0, 0.0);
+        t.belief.x.fixed_rows_mut::<3>(POS).copy_from(&r_q);
+        let dir = dir_deg.to_radians();
+        t.belief.x.fixed_rows_mut::<3>(VEL).copy_from(&Vector3::new(1.15 * dir.cos(), 1.15 * dir.sin(), 0.0));
+        t.belief.P.fixed_view_mut::<3, 3>(VEL, VEL).copy_from(&(Matrix3::identity() * 0.01));
+        est.update_heading_bayes(&mut t, None, 0.02);
+        wrap_half_turn(t.heading_rad - heading).to_degrees()
+    }
+
+    /// The velocity's direction measures the heading, gated: 5° off (within its σ of ~5°) it
+    /// pulls the heading; 68° off — a braking car's velocity swinging while its σ says it is
+    /// known, `stop-and-go` at 5 px — it is the velocity's error and moves nothing.
+    #[test]
+    fn a_velocity_pointing_where_the_car_cannot_turn_is_not_its_heading() {
+        let near = heading_moved_by_velocity(95.0);
+        let far = heading_moved_by_velocity(158.0);
+        eprintln!("5° off moved {near:.3}°, 68° off moved {far:.3}°");
+        assert!(near > 0.01 && near < 5.0, "{near}");
+        assert_eq!(far, 0.0);
     }
 
     /// Over the last half of 20 s of a car standing still (2-px boxes): the RMS heading
