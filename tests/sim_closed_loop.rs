@@ -176,3 +176,24 @@ fn the_manoeuvre_model_takes_over_within_a_second_of_a_hard_brake() {
     let first_high = out.samples.iter().find(|s| s.t_s >= 17.0 && s.p_manoeuvre.is_some_and(|p| p > 0.8)).map(|s| s.t_s - 17.0);
     assert!(first_high.is_some_and(|dt| dt <= 1.0), "braking: the manoeuvre model must exceed 0.8 within 1 s (first at {first_high:?} s; max in the first second {:?})", braking.iter().copied().fold(f64::NAN, f64::max));
 }
+
+/// A pedestrian (0.5 m long) yaws at 120 °/s and turns on the spot: its heading's walk is the
+/// reference car's scaled to its length (`TargetConfig::length_scale`). Told a car's yaw
+/// instead (20 °/√s, a 5-m least turning radius), the box model's heading cannot follow its
+/// turns, and with sharp 0.5-px boxes the filter is over-confident through every turn.
+/// Measured on `pedestrian` at 0.5 px, seed 1: ANEES 2.5 / 0.14 m/s scaled, 31 / 0.18 m/s
+/// with the car's yaw.
+#[test]
+fn a_pedestrian_s_heading_follows_its_turns_on_the_spot() {
+    let mut s = scenario("pedestrian", 40.0);
+    s.detector.edge_noise_px = 0.5;
+    let scaled = sim(&s, Variant::default()).metrics;
+    let k = s.estimator.target.length_scale();
+    s.estimator.target.heading_rate_std_dps *= k;
+    s.estimator.target.heading_turn_radius_m /= k;
+    let car_yaw = sim(&s, Variant::default()).metrics;
+    eprintln!("scaled: ANEES {:.2} {:.3} m/s; car's yaw: ANEES {:.2} {:.3} m/s", scaled.anees, scaled.vel_rmse, car_yaw.anees, car_yaw.vel_rmse);
+    assert!(scaled.anees < 0.3 * car_yaw.anees, "{scaled:?} against {car_yaw:?}");
+    assert!(scaled.vel_rmse < car_yaw.vel_rmse, "{scaled:?} against {car_yaw:?}");
+    assert_eq!(scaled.estimator_resets, 0, "{scaled:?}");
+}

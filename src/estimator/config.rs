@@ -170,21 +170,28 @@ pub struct TargetConfig {
     /// the velocity's direction (`TargetEstimator::update_heading_bayes`), instead of the
     /// chord of travel. Off: the chord (`heading_baseline_m`).
     pub heading_from_aspect: bool,
-    /// How fast the heading's belief loses what it knew (deg per √s: a random walk): a
-    /// car's turn of 20 °/s is followed within about a second.
+    /// How fast the heading's belief loses what it knew (deg per √s: a random walk), for
+    /// the reference car ([`REFERENCE_LENGTH_M`] long): a car's turn of 20 °/s is followed
+    /// within about a second. A target `length_m` long yaws `REFERENCE_LENGTH_M /
+    /// length_m` times as fast — its ends swing at the same speed (a pedestrian's 0.5 m:
+    /// 184 °/√s, a 12-m lorry's 7.7).
     pub heading_rate_std_dps: f64,
-    /// The least radius the target turns on (m; 0: no bound): a car's yaw rate is its speed
-    /// times its path's curvature, so a slow car turns slowly and a stopped one not at all.
-    /// The heading's random walk is at most `(speed + σ_v) / heading_turn_radius_m` per √s
-    /// (the spread of that yaw rate over one second). A target that turns on the spot is
-    /// a box seen the same way round (a pedestrian's square footprint), where the heading
-    /// matters little.
+    /// The least radius the reference car turns on (m; 0: no bound): a car's yaw rate is its
+    /// speed times its path's curvature, so a slow car turns slowly and a stopped one not at
+    /// all. The heading's random walk is at most `(speed + σ_v) / radius` per √s (the
+    /// spread of that yaw rate over one second), with the radius scaled to the target's
+    /// length like its wheelbase (`length_m / REFERENCE_LENGTH_M` times this; a
+    /// pedestrian's 0.54 m: it turns on the spot).
     pub heading_turn_radius_m: f64,
 }
 
+/// The length of the car whose yaw the heading's walk is configured for (m): the default
+/// target's (`heading_rate_std_dps`, `heading_turn_radius_m`).
+pub const REFERENCE_LENGTH_M: f64 = 4.6;
+
 impl Default for TargetConfig {
     fn default() -> Self {
-        Self { shape: Shape::Box, length_m: 4.6, width_m: 1.8, height_m: 1.5, heading_min_speed_mps: 0.5, heading_baseline_m: 1.5, heading_std_deg: 0.5, heading_velocity_std_deg: 3.0, heading_std_unknown_deg: 10.0, heading_from_aspect: true, heading_rate_std_dps: 20.0, heading_turn_radius_m: 5.0 }
+        Self { shape: Shape::Box, length_m: REFERENCE_LENGTH_M, width_m: 1.8, height_m: 1.5, heading_min_speed_mps: 0.5, heading_baseline_m: 1.5, heading_std_deg: 0.5, heading_velocity_std_deg: 3.0, heading_std_unknown_deg: 10.0, heading_from_aspect: true, heading_rate_std_dps: 20.0, heading_turn_radius_m: 5.0 }
     }
 }
 
@@ -192,6 +199,12 @@ impl TargetConfig {
     /// The side area the flat model uses, `A = length × height` (m²).
     pub fn side_area_m2(&self) -> f64 {
         self.length_m * self.height_m
+    }
+
+    /// The target's length over the reference car's: how much slower it yaws and how much
+    /// wider it turns (`heading_rate_std_dps`, `heading_turn_radius_m`).
+    pub fn length_scale(&self) -> f64 {
+        self.length_m / REFERENCE_LENGTH_M
     }
 }
 

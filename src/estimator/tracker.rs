@@ -1344,10 +1344,14 @@ const HEADING_GATE_SIGMAS: f64 = 6.0;
 
 /// The heading's random walk (rad per √s) of a target moving at up to `speed_mps`: the
 /// configured one, bounded by the yaw rate of the tightest turn at that speed
-/// (`TargetConfig::heading_turn_radius_m`).
+/// (`TargetConfig::heading_turn_radius_m`), both scaled from the reference car to the
+/// target's length (`TargetConfig::length_scale`): a target half as long yaws twice as
+/// fast on a turn half as tight (a pedestrian turns on the spot).
 fn heading_walk_rad(tc: &TargetConfig, speed_mps: f64) -> f64 {
-    let walk = tc.heading_rate_std_dps.to_radians();
-    if tc.heading_turn_radius_m > 0.0 { walk.min(speed_mps.max(0.0) / tc.heading_turn_radius_m) } else { walk }
+    let k = tc.length_scale();
+    let walk = tc.heading_rate_std_dps.to_radians() / k;
+    let radius_m = tc.heading_turn_radius_m * k;
+    if radius_m > 0.0 { walk.min(speed_mps.max(0.0) / radius_m) } else { walk }
 }
 
 /// `x` wrapped into `(−π/2, π/2]`: a box is the same turned by π.
