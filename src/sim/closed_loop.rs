@@ -370,6 +370,8 @@ pub fn run(scenario: &Scenario, variant: &Variant, progress: &mut dyn FnMut(f64)
             edge_noise_px: core.target().estimator().edge_noise_px(),
             size_scale: core.target().estimator().size_scale(),
             p_manoeuvre: core.target().estimator().model_probabilities().map(|mu| mu[crate::estimator::imm::MANOEUVRE]),
+            truth_heading_rad: target.heading_rad,
+            est_heading_rad: core.target().estimator().heading_rad(),
         });
         step_vehicle(&mut vehicle, &flown, substeps, dt_phys_s);
         if tick % report_every == 0 {

@@ -87,6 +87,9 @@ pub struct Sample {
     pub size_scale: f64,
     /// The manoeuvre model's probability (`imm.rs`), while tracking with the IMM.
     pub p_manoeuvre: Option<f64>,
+    /// The true target's heading (rad, from north) and the box model's, while tracking.
+    pub truth_heading_rad: f64,
+    pub est_heading_rad: Option<f64>,
 }
 
 impl Sample {

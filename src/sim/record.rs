@@ -49,6 +49,8 @@ pub const CSV_COLUMNS: &[&str] = &[
     "edge_noise_px",
     "size_scale",
     "p_manoeuvre",
+    "true_heading_deg",
+    "est_heading_deg",
 ];
 
 fn opt(v: Option<f64>) -> String {
@@ -100,6 +102,8 @@ pub fn csv(samples: &[Sample]) -> String {
             format!("{:.4}", x.edge_noise_px),
             format!("{:.5}", x.size_scale),
             opt(x.p_manoeuvre),
+            format!("{:.6}", x.truth_heading_rad.to_degrees()),
+            opt(x.est_heading_rad.map(f64::to_degrees)),
         ];
         let _ = writeln!(s, "{}", fields.join(","));
     }
