@@ -62,6 +62,7 @@ pub const TUNING_KEYS: &[&str] = &[
     "estimator.target.heading_from_aspect",
     "estimator.target.heading_rate_std_dps",
     "estimator.target.heading_turn_radius_m",
+    "estimator.target.heading_velocity_snr",
     // The controller's gains and laws.
     "controller.gain_lambda_per_s",
     "controller.feed_forward",

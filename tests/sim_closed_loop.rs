@@ -197,3 +197,36 @@ fn a_pedestrian_s_heading_follows_its_turns_on_the_spot() {
     assert!(scaled.vel_rmse < car_yaw.vel_rmse, "{scaled:?} against {car_yaw:?}");
     assert_eq!(scaled.estimator_resets, 0, "{scaled:?}");
 }
+
+/// The box model's heading while standing, and the velocity, on `stop-and-go` at 5 px with
+/// and without the velocity-direction gate `TargetConfig::heading_velocity_snr`: without it,
+/// each brake's last second (the speed down to the velocity's noise, a range rate 0.5 m/s
+/// off) walks the heading 30° off, the stopped car keeps it, and the wrong box model biases
+/// the position the standing car is tracked at. A box is the same turned by π, so the
+/// heading's error is taken modulo a half turn. Measured (seed 3, 45 s): 7.9° standing and
+/// 0.263 m/s gated, 26.0° and 0.398 m/s without.
+fn standing_heading_and_velocity(snr: f64) -> (f64, f64) {
+    let mut s = scenario("stop-and-go", 45.0);
+    s.detector.edge_noise_px = 5.0;
+    s.seed = 3;
+    s.estimator.target.heading_velocity_snr = snr;
+    let out = sim(&s, Variant::default());
+    let standing: Vec<f64> = out
+        .samples
+        .iter()
+        .filter(|x| x.t_s >= s.metrics.settle_s && x.truth_v_ned_mps.norm() < 1e-6)
+        .filter_map(|x| x.est_heading_rad.map(|h| (0.5 * wrap_pi(2.0 * (h - x.truth_heading_rad))).to_degrees()))
+        .collect();
+    assert!(standing.len() > 500, "the car must stand and be tracked ({} samples)", standing.len());
+    let rms = (standing.iter().map(|d| d * d).sum::<f64>() / standing.len() as f64).sqrt();
+    (rms, out.metrics.vel_rmse)
+}
+
+#[test]
+fn a_braking_car_s_slow_velocity_does_not_turn_its_heading() {
+    let (heading, vel) = standing_heading_and_velocity(boxtrack::estimator::EstimatorConfig::default().target.heading_velocity_snr);
+    let (heading_off, vel_off) = standing_heading_and_velocity(0.0);
+    eprintln!("gated: {heading:.1}° standing, {vel:.3} m/s; ungated: {heading_off:.1}°, {vel_off:.3} m/s");
+    assert!(heading < 0.5 * heading_off, "{heading} against {heading_off}");
+    assert!(vel < vel_off, "{vel} against {vel_off}");
+}

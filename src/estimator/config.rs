@@ -183,6 +183,15 @@ pub struct TargetConfig {
     /// length like its wheelbase (`length_m / REFERENCE_LENGTH_M` times this; a
     /// pedestrian's 0.54 m: it turns on the spot).
     pub heading_turn_radius_m: f64,
+    /// The velocity's direction measures the heading only where the speed is at least this
+    /// many times the velocity's standard deviation (and `heading_min_speed_mps`). Below,
+    /// its direction is not the Gaussian of σ `σ_v / speed` the update assumes: with
+    /// Gaussian velocity noise its spread is 1.21 × that at 2, 1.24 × at 1.5 and 1.12 ×
+    /// at 1 (where it points backwards one time in six; 2.3 % at 2), and the filter's
+    /// velocity, a smoothed state whose error persists from step to step, then walks the
+    /// heading by many small steps — a braking car's range-rate noise turned into a heading
+    /// 30° off, held while it stood (docs/estimator.md).
+    pub heading_velocity_snr: f64,
 }
 
 /// The length of the car whose yaw the heading's walk is configured for (m): the default
@@ -191,7 +200,7 @@ pub const REFERENCE_LENGTH_M: f64 = 4.6;
 
 impl Default for TargetConfig {
     fn default() -> Self {
-        Self { shape: Shape::Box, length_m: REFERENCE_LENGTH_M, width_m: 1.8, height_m: 1.5, heading_min_speed_mps: 0.5, heading_baseline_m: 1.5, heading_std_deg: 0.5, heading_velocity_std_deg: 3.0, heading_std_unknown_deg: 10.0, heading_from_aspect: true, heading_rate_std_dps: 20.0, heading_turn_radius_m: 5.0 }
+        Self { shape: Shape::Box, length_m: REFERENCE_LENGTH_M, width_m: 1.8, height_m: 1.5, heading_min_speed_mps: 0.5, heading_baseline_m: 1.5, heading_std_deg: 0.5, heading_velocity_std_deg: 3.0, heading_std_unknown_deg: 10.0, heading_from_aspect: true, heading_rate_std_dps: 20.0, heading_turn_radius_m: 5.0, heading_velocity_snr: 2.0 }
     }
 }
 
@@ -220,6 +229,7 @@ impl Validate for TargetConfig {
         errors.check(ConfigError::in_range(key, "heading_std_unknown_deg", self.heading_std_unknown_deg, 0.0, 90.0));
         errors.check(ConfigError::in_range(key, "heading_rate_std_dps", self.heading_rate_std_dps, 0.0, 360.0));
         errors.check(ConfigError::in_range(key, "heading_turn_radius_m", self.heading_turn_radius_m, 0.0, 1e4));
+        errors.check(ConfigError::in_range(key, "heading_velocity_snr", self.heading_velocity_snr, 0.0, 100.0));
     }
 }
 

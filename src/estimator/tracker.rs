@@ -1223,7 +1223,7 @@ impl TargetEstimator {
         let mut mean = t.heading_rad;
         let ray = Vector3::new(x[POS], x[POS + 1], x[POS + 2]) - t.pose.kin.r_c_ned_m;
         let los_rad = ray.y.atan2(ray.x);
-        let moving = speed >= tc.heading_min_speed_mps;
+        let moving = speed >= tc.heading_min_speed_mps.max(tc.heading_velocity_snr * sigma_v);
         if moving {
             // A box turned by δ either way from the line of sight has the same shape, so
             // the shape cannot tell the two apart, but the centre of its box can (the nearer
