@@ -180,13 +180,15 @@ const TOL_DEFAULT: f64 = 1e-7;
 fn compare_default(cfg: EstimatorConfig, scene: SyntheticConfig, tag: &str) {
     let k = Intrinsics::default();
     let mut samples = stream(&scene, &k, &CameraMount::default());
-    // 16 frames of boxes 200 px off: beyond the inflation's reach, the gate rejects them until
-    // the filter re-initialises from one, then rejects the true boxes after the burst until it
+    // 16 frames of boxes 100 px lower (and clear of the image's edge, from which no track
+    // starts): beyond the inflation's reach, the gate rejects them until the filter
+    // re-initialises from one, then rejects the true boxes after the burst until it
     // re-initialises again.
     for s in &mut samples[1300..1316] {
         if let Some(b) = s.bbox.as_mut() {
-            b.x0 += 200.0;
-            b.x1 += 200.0;
+            b.y0 += 100.0;
+            b.y1 += 100.0;
+            assert!(b.y1 < 470.0, "{b:?}");
         }
     }
     let (input, rust) = record_replay(&cfg, &k, &CameraMount::default(), &samples).unwrap();

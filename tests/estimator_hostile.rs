@@ -165,3 +165,24 @@ fn x3_near_zero_far_targets_and_tiny_boxes() {
         }
     }
 }
+
+/// A box at the image's edge measures only the part inside the image, so a track started
+/// from it sets a target the image cuts in half at √2 its range and off its centre (found
+/// on `paper` with 4-s blackouts: a box cut on three sides started a track 14 m above the
+/// ground, and the vehicle chased it to 0.26 d_exp of the car). No track starts from one,
+/// on any side; the first box clear of the edges starts it.
+#[test]
+fn no_track_starts_from_a_box_cut_by_the_image_edge() {
+    let s = samples(8);
+    let b = s[0].bbox.unwrap();
+    let cuts = [BoxPx { x0: 0.0, ..b }, BoxPx { x1: 640.0, ..b }, BoxPx { y0: 0.0, ..b }, BoxPx { y1: 480.0, ..b }];
+    let mut est = estimator();
+    for (x, cut) in s.iter().zip(cuts.iter()) {
+        let rep = est.step(x.t_s, &x.vehicle, Some(cut)).unwrap();
+        assert_eq!(rep.fusion, Fusion::Waiting, "{cut:?}");
+        assert!(est.estimate().is_none());
+    }
+    let rep = est.step(s[4].t_s, &s[4].vehicle, s[4].bbox.as_ref()).unwrap();
+    assert_eq!(rep.fusion, Fusion::Initialised { after_reset: None });
+    assert!(est.estimate().is_some());
+}

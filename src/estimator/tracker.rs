@@ -1113,6 +1113,9 @@ impl TargetEstimator {
     /// the ray, zero velocity with a large variance; the covariance of the position follows
     /// the features' through the Jacobian (so `r_c = r_q − R p` holds from the start).
     fn initial_track(&self, pose: &Pose, m: &BoxMeasurement) -> Option<Track> {
+        if m.clip_nc != UNCLIPPED {
+            return None;
+        }
         let R_ne = pose.kin.R_ne;
         let flat_area = self.target_model().side_area_m2();
         // The box model's heading before any velocity: the long side faces the camera.
