@@ -407,7 +407,7 @@ def score(tlog: Tlog, target_rows: List[dict], meta: dict, vehicle: VehicleTruth
             continue
         counted += 1
         outcome = r["outcome"]
-        in_fov += outcome in ("detected", "occluded", "dropout")
+        in_fov += outcome in ("detected", "occluded", "dropout", "missed")
         detected += outcome == "detected"
         t = float(r["t_unix_s"])
         truth = (float(r["n_m"]), float(r["e_m"]), float(r["d_m"]))

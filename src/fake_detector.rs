@@ -290,6 +290,8 @@ pub struct Counts {
     pub out_of_view: u64,
     pub occluded: u64,
     pub dropout: u64,
+    /// In view, but the noisy box fell under the detector's minimum size (`Outcome::Missed`).
+    pub missed: u64,
     /// Camera ticks with no pose at the capture time (no frame made).
     pub no_pose: u64,
 }
@@ -303,6 +305,7 @@ impl Counts {
             Outcome::OutOfView => self.out_of_view += 1,
             Outcome::Occluded => self.occluded += 1,
             Outcome::Dropout => self.dropout += 1,
+            Outcome::Missed => self.missed += 1,
         }
     }
 }

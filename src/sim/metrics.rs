@@ -15,9 +15,10 @@
 //! - `vel_rmse`: `sqrt(mean |v̂_NE − v_NE|²)` over the same frames (m/s, horizontal).
 //! - `in_fov_pct`: percentage of counted frames in which the detector *could* see the target:
 //!   every corner in front of the camera, at least `min_visible_fraction` of the true box
-//!   inside the image and the clipped box at least `min_size_px` — i.e. every outcome except
-//!   `behind` and `out_of_view` (occlusions and random dropouts do not count against it: they
-//!   are the world's doing, not the tracker's). `full_view_pct`: the true box entirely inside.
+//!   inside the image and the true box's part inside it at least `min_size_px` — i.e. every
+//!   outcome except `behind` and `out_of_view` (occlusions, random dropouts and boxes the
+//!   edge noise shrank below `min_size_px`, `missed`, do not count against it: they are the
+//!   world's doing, not the tracker's). `full_view_pct`: the true box entirely inside.
 //! - `dist_err_rms`: RMS over counted frames of `d − d_des`, `d` the true horizontal distance
 //!   from the camera to the target's centre, `d_des` the distance the controller is told to
 //!   hold to the estimator's reference point (`d_exp_m`) plus that point's offset from the
@@ -108,7 +109,7 @@ impl Sample {
     }
     /// Whether the detector could see the target on this frame (see `in_fov_pct`).
     pub fn in_fov(&self) -> bool {
-        matches!(self.outcome, Some(Outcome::Detected | Outcome::Occluded | Outcome::Dropout))
+        matches!(self.outcome, Some(Outcome::Detected | Outcome::Occluded | Outcome::Dropout | Outcome::Missed))
     }
 }
 

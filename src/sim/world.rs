@@ -197,10 +197,14 @@ pub enum Outcome {
     Detected,
     /// A corner is not in front of the camera.
     Behind,
-    /// Nothing (or too little) of the box is inside the image, or it is too small.
+    /// Nothing (or too little) of the box is inside the image, or what is inside is smaller
+    /// than the detector reports (`min_size_px`).
     OutOfView,
     Occluded,
     Dropout,
+    /// In view and large enough, but the edge noise made the box smaller than `min_size_px`:
+    /// the detector missed it, as it misses a dropout.
+    Missed,
 }
 
 impl Outcome {
@@ -211,6 +215,7 @@ impl Outcome {
             Outcome::OutOfView => "out_of_view",
             Outcome::Occluded => "occluded",
             Outcome::Dropout => "dropout",
+            Outcome::Missed => "missed",
         }
     }
 }
@@ -284,12 +289,13 @@ impl Detector {
         };
         let result = |bbox, outcome| Detection { true_box: Some(tb), bbox, outcome };
         let visible = tb.clipped(w, h).map_or(0.0, |c| c.area_px2() / tb.area_px2());
-        if visible < self.cfg.min_visible_fraction.max(1e-12) {
+        let large_enough = |b: &BoxPx| b.width_px().min(b.height_px()) >= self.cfg.min_size_px;
+        if visible < self.cfg.min_visible_fraction.max(1e-12) || !tb.clipped(w, h).is_some_and(|c| large_enough(&c)) {
             return result(None, Outcome::OutOfView);
         }
         let noisy = BoxPx { x0: tb.x0 + n[0], y0: tb.y0 + n[1], x1: tb.x1 + n[2], y1: tb.y1 + n[3] };
-        let Some(b) = noisy.clipped(w, h).filter(|b| b.width_px().min(b.height_px()) >= self.cfg.min_size_px) else {
-            return result(None, Outcome::OutOfView);
+        let Some(b) = noisy.clipped(w, h).filter(large_enough) else {
+            return result(None, Outcome::Missed);
         };
         if self.is_occluded(t_s) {
             return result(None, Outcome::Occluded);
@@ -417,6 +423,26 @@ mod tests {
         }
         let sigma = (sq / n as f64).sqrt();
         assert!((sigma - 2.0).abs() < 0.05, "σ = {sigma}");
+    }
+
+    /// A box a few pixels high: the edge noise sometimes shrinks it under the detector's
+    /// minimum, a miss (`Missed`, the world's doing, in view); a true box under the minimum
+    /// is not in view at all.
+    #[test]
+    fn a_box_the_noise_shrinks_under_the_minimum_is_missed_not_out_of_view() {
+        let k = Intrinsics::default();
+        let cam = CameraPose::of(&vehicle(95.0, PI, 0.0), &CameraMount::default());
+        let t = target_east_at_origin();
+        let tb = true_box(&t, &cam, &k).unwrap();
+        assert!((5.0..7.0).contains(&tb.height_px()), "{tb:?}");
+        let count = |min_size_px: f64| {
+            let mut d = Detector::new(DetectorConfig { min_size_px, ..cfg(2.0) }, k, 5, 100.0);
+            let outcomes: Vec<Outcome> = (0..2000).map(|i| d.detect(i as f64 * 0.02, &t, &cam).outcome).collect();
+            (outcomes.iter().filter(|o| **o == Outcome::Missed).count(), outcomes.iter().filter(|o| **o == Outcome::OutOfView).count())
+        };
+        let (missed, out) = count(4.0);
+        assert!(missed > 50 && out == 0, "missed {missed}, out of view {out}");
+        assert_eq!(count(8.0), (0, 2000));
     }
 
     #[test]
