@@ -210,6 +210,14 @@ impl TargetConfig {
         self.length_m * self.height_m
     }
 
+    /// How far the footprint's corner nearest a camera can lie from its centre, over every
+    /// heading, minus how near (m): `(√(L² + W²) − min(L, W)) / 2`. The ground row measures
+    /// that corner, so this is what a wrong heading can move it by: 1.57 m for the reference
+    /// car, 0.10 m for a 0.5-m pedestrian.
+    pub fn corner_offset_spread_m(&self) -> f64 {
+        0.5 * (self.length_m.hypot(self.width_m) - self.length_m.min(self.width_m))
+    }
+
     /// The target's length over the reference car's: how much slower it yaws and how much
     /// wider it turns (`heading_rate_std_dps`, `heading_turn_radius_m`).
     pub fn length_scale(&self) -> f64 {

@@ -56,7 +56,11 @@ pub struct SizeConfig {
     pub min_std_rel: f64,
     /// Fuse the ground as a pseudo-measurement inside the UKF (`tracker`, the ground row):
     /// the bottom edge of each fused box, intersected with the ground, is the forward
-    /// distance of the box model's lowest corner. Needs the box model and a ground height.
+    /// distance of the box model's lowest corner. Needs the box model and a ground height,
+    /// and is fused only where the footprint's unknown heading moves that corner by at most
+    /// the row's own noise (`TargetConfig::corner_offset_spread_m` against the terrain's and
+    /// the bottom edge's σ): a pedestrian's, or any target far enough away; a car's near
+    /// one is not.
     pub ground_fuse: bool,
     /// The documented threshold: the ground row is fused only where its standard deviation
     /// (terrain, the bottom edge's pixel noise, the size's and heading's uncertainty in the
@@ -82,7 +86,7 @@ pub struct SizeConfig {
 
 impl Default for SizeConfig {
     fn default() -> Self {
-        Self { enabled: true, terrain_std_m: 0.1, min_height_m: 0.5, sample_interval_s: 0.5, max_step_rel: 0.05, prior_std_rel: 0.3, max_scale: 2.0, min_std_rel: 0.02, ground_fuse: false, ground_max_std_rel: 0.15, ground_direct: true, direct_min_depression_deg: 2.0, ground_max_rate_rel_per_s: 0.5 }
+        Self { enabled: true, terrain_std_m: 0.1, min_height_m: 0.5, sample_interval_s: 0.5, max_step_rel: 0.05, prior_std_rel: 0.3, max_scale: 2.0, min_std_rel: 0.02, ground_fuse: true, ground_max_std_rel: 0.15, ground_direct: true, direct_min_depression_deg: 2.0, ground_max_rate_rel_per_s: 0.5 }
     }
 }
 

@@ -718,6 +718,11 @@ impl TargetEstimator {
     /// Fuses the ground row into `belief` (after its box) where it is informative (the
     /// threshold `ground_max_std_rel`); the belief unchanged otherwise.
     fn fuse_ground(&self, belief: Belief<N_X>, obs: &GroundObs, track: &Track, pose: &Pose, ctx: &MeasurementContext) -> Result<(Belief<N_X>, bool), UkfError> {
+        // Where the footprint's heading could move the measured corner by more than the row's
+        // own noise, its errors are the heading's, which persist from box to box: not fused.
+        if self.target_model().corner_offset_spread_m() > obs.var.sqrt() {
+            return Ok((belief, false));
+        }
         let row = GroundRow { ctx, fwd_e: obs.fwd_e };
         let p = row.centre(&belief.x);
         let Some(c) = row.lowest_corner(&p) else { return Ok((belief, false)) };
@@ -1451,6 +1456,46 @@ mod tests {
         assert!(direct < 4.0 && (k_direct / 0.7 - 1.0).abs() < 0.03, "direct {direct} k {k_direct}");
         assert!(slow > 5.0 && slow > 1.5 * direct, "slow {slow} direct {direct}");
         assert!(none > 20.0, "{none}");
+    }
+
+    /// Over 3–20 s of a 3-px stream of `target` (camera ~1 m up, the ground at D = 0, the
+    /// estimator told the right size): the mean position error (% of range) and the share of
+    /// the fused boxes whose ground row was fused, with the row on or off.
+    fn ground_row_error_pct(target: TargetConfig, ground_fuse: bool) -> (f64, f64) {
+        let k = Intrinsics::default();
+        let s = stream(&SyntheticConfig { steps: 1001, dropout_prob: 0.0, edge_noise_px: 3.0, target, ..SyntheticConfig::default() }, &k, &CameraMount::default());
+        let mut cfg = EstimatorConfig { target, ..EstimatorConfig::default() };
+        cfg.size.ground_fuse = ground_fuse;
+        let mut est = TargetEstimator::new(cfg, k, CameraMount::default()).unwrap();
+        est.set_ground_d(Some(0.0));
+        let (mut sum, mut n) = (0.0, 0);
+        for x in &s {
+            est.step(x.t_s, &x.vehicle, x.bbox.as_ref()).unwrap();
+            if let (Some(e), true) = (est.estimate(), x.t_s >= 3.0) {
+                sum += 100.0 * (e.r_q_ned_m - x.target_centre_ned_m).norm() / e.range_m.max(1e-3);
+                n += 1;
+            }
+        }
+        let c = est.counters();
+        (sum / n.max(1) as f64, c.ground_fused as f64 / c.fused.max(1) as f64)
+    }
+
+    /// Issue 9, "Range without a known size": the ground row is fused where the footprint's
+    /// heading cannot move the corner it measures by more than the row's noise — a
+    /// pedestrian's (0.10 m of spread), where it measures the range better than the box's
+    /// area, whose noise a 35-px-wide box's width dominates (measured: every fused box, 1.31
+    /// → 1.04 % of range) — and not a near car's (1.57 m: none of its boxes).
+    #[test]
+    fn the_ground_row_is_fused_for_a_pedestrian_s_footprint_and_not_a_car_s() {
+        let walker = TargetConfig { shape: Shape::Box, length_m: 0.5, width_m: 0.5, height_m: 1.75, ..TargetConfig::default() };
+        let car = TargetConfig { shape: Shape::Box, ..TargetConfig::default() };
+        let (with_row, share) = ground_row_error_pct(walker, true);
+        let (without_row, _) = ground_row_error_pct(walker, false);
+        let (_, car_share) = ground_row_error_pct(car, true);
+        eprintln!("pedestrian {with_row:.2} % with the row ({:.0} % of boxes), {without_row:.2} % without; car {:.0} %", 100.0 * share, 100.0 * car_share);
+        assert!(share > 0.9, "{share}");
+        assert!(with_row < 0.9 * without_row, "{with_row} {without_row}");
+        assert_eq!(car_share, 0.0);
     }
 
     /// Over the last half of a 10-s stream of a car `scale` times the one the estimator is
