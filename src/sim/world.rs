@@ -288,9 +288,10 @@ impl Detector {
             return Detection { true_box: None, bbox: None, outcome: Outcome::Behind };
         };
         let result = |bbox, outcome| Detection { true_box: Some(tb), bbox, outcome };
-        let visible = tb.clipped(w, h).map_or(0.0, |c| c.area_px2() / tb.area_px2());
+        let in_image = tb.clipped(w, h);
+        let visible = in_image.map_or(0.0, |c| c.area_px2() / tb.area_px2());
         let large_enough = |b: &BoxPx| b.width_px().min(b.height_px()) >= self.cfg.min_size_px;
-        if visible < self.cfg.min_visible_fraction.max(1e-12) || !tb.clipped(w, h).is_some_and(|c| large_enough(&c)) {
+        if visible < self.cfg.min_visible_fraction.max(1e-12) || !in_image.is_some_and(|c| large_enough(&c)) {
             return result(None, Outcome::OutOfView);
         }
         let noisy = BoxPx { x0: tb.x0 + n[0], y0: tb.y0 + n[1], x1: tb.x1 + n[2], y1: tb.y1 + n[3] };
