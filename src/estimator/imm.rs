@@ -28,7 +28,7 @@
 //! stationary probabilities. So ten steps of 0.02 s switch as one of 0.2 s: the
 //! probabilities do not depend on the frame rate.
 
-use nalgebra::{SMatrix, SVector};
+use nalgebra::SVector;
 
 use super::ukf::Belief;
 
@@ -85,13 +85,31 @@ pub fn posterior(c: &Probabilities, log_likelihood: &[f64; N_MODELS]) -> Option<
 
 /// Step 4 (and the mixing of step 1): the Gaussian with the mixture's mean and covariance,
 /// `x = Σ w_j x_j`, `P = Σ w_j (P_j + (x_j − x)(x_j − x)ᵀ)`, for weights summing to one.
+/// The spread of the means is summed by pairs, `Σ_j w_j d_j d_jᵀ = Σ_{i<j} w_i w_j δ_ij δ_ijᵀ`
+/// with `δ_ij = x_i − x_j`: the same matrix with one outer product for two models instead of
+/// two, and no mean subtracted first.
 pub fn combine<const N: usize>(beliefs: &[Belief<N>; N_MODELS], w: &[f64; N_MODELS]) -> Belief<N> {
     let x = mean(beliefs, w);
-    let P: SMatrix<f64, N, N> = (0..N_MODELS).fold(SMatrix::zeros(), |acc, j| {
-        let d = beliefs[j].x - x;
-        acc + (beliefs[j].P + d * d.transpose()) * w[j]
-    });
-    Belief { x, P: 0.5 * (P + P.transpose()) }
+    let mut P = beliefs[0].P * w[0];
+    for j in 1..N_MODELS {
+        P += beliefs[j].P * w[j];
+    }
+    for i in 0..N_MODELS {
+        for j in i + 1..N_MODELS {
+            let (d, s) = (beliefs[i].x - beliefs[j].x, w[i] * w[j]);
+            // Element by element, so that `P` stays exactly symmetric.
+            for c in 0..N {
+                for r in c..N {
+                    let v = s * (d[r] * d[c]);
+                    P[(r, c)] += v;
+                    if r != c {
+                        P[(c, r)] += v;
+                    }
+                }
+            }
+        }
+    }
+    Belief { x, P }
 }
 
 /// The mixture's mean alone, `Σ w_j x_j`.

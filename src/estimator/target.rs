@@ -289,11 +289,13 @@ pub struct MeasurementContext {
 pub enum ShapeGeometry {
     /// A flat side of area `A` (m²) facing the camera.
     Flat { area_m2: f64 },
-    /// The 8 corners of the target box relative to its centre, in `e` axes (m), and the
-    /// rotation from `e` to the real camera: the model predicts the box the REAL camera's
-    /// detector reports (axis-aligned in its rolled image) and maps it into `e` exactly as
-    /// the measurement is mapped (`geometry::rotate_feature`), so no de-rolling is needed.
-    Box { corners_e_m: [Vector3<f64>; 8], R_ce: Matrix3<f64> },
+    /// The 8 corners of the target box relative to its centre, in the REAL camera's axes (m),
+    /// and the rotation from `e` to the real camera: the model predicts the box the REAL
+    /// camera's detector reports (axis-aligned in its rolled image) and maps it into `e`
+    /// exactly as the measurement is mapped (`geometry::rotate_feature`), so no de-rolling is
+    /// needed. The corners are kept in the camera's axes so that a box's projection rotates
+    /// its centre alone, not each corner.
+    Box { corners_c_m: [Vector3<f64>; 8], R_ce: Matrix3<f64> },
 }
 
 impl ShapeGeometry {
@@ -302,20 +304,30 @@ impl ShapeGeometry {
     pub fn new(target: &TargetConfig, heading_rad: f64, R_ne: &Matrix3<f64>, R_ec: &Matrix3<f64>) -> Self {
         match target.shape {
             Shape::Flat => ShapeGeometry::Flat { area_m2: target.side_area_m2() },
-            Shape::Box => {
-                let (s, c) = heading_rad.sin_cos();
-                let R_nt = Matrix3::new(c, -s, 0.0, s, c, 0.0, 0.0, 0.0, 1.0);
-                let R_et = R_ne.transpose() * R_nt;
-                let half = Vector3::new(target.length_m, target.width_m, target.height_m) * 0.5;
-                let mut corners_e_m = [Vector3::zeros(); 8];
-                for (k, c) in corners_e_m.iter_mut().enumerate() {
-                    let sign = |bit: usize| if k & bit == 0 { -1.0 } else { 1.0 };
-                    *c = R_et * Vector3::new(sign(1) * half.x, sign(2) * half.y, sign(4) * half.z);
-                }
-                ShapeGeometry::Box { corners_e_m, R_ce: R_ec.transpose() }
-            }
+            Shape::Box => Self::turned_box(target, heading_rad, &(R_ec.transpose() * R_ne.transpose()), R_ec.transpose()),
         }
     }
+
+    /// The box model with heading `heading_rad`, from NED → real camera `R_cn`.
+    fn turned_box(target: &TargetConfig, heading_rad: f64, R_cn: &Matrix3<f64>, R_ce: Matrix3<f64>) -> Self {
+        ShapeGeometry::Box { corners_c_m: box_corners_c_m(target, heading_rad, R_cn), R_ce }
+    }
+}
+
+/// The box model's 8 corners about its centre in the real camera's axes (m), heading
+/// `heading_rad`, NED → real camera `R_cn`. Its length, width and height axes in the camera
+/// are `R_cn` times the target's axes `[c, s, 0]`, `[−s, c, 0]` and `[0, 0, 1]`; the corners
+/// are their ± half-extents summed.
+fn box_corners_c_m(target: &TargetConfig, heading_rad: f64, R_cn: &Matrix3<f64>) -> [Vector3<f64>; 8] {
+    let (s, c) = heading_rad.sin_cos();
+    let (n0, n1) = (R_cn.column(0), R_cn.column(1));
+    let length = (n0 * c + n1 * s) * (0.5 * target.length_m);
+    let width = (n1 * c - n0 * s) * (0.5 * target.width_m);
+    let height = R_cn.column(2) * (0.5 * target.height_m);
+    std::array::from_fn(|k| {
+        let sign = |bit: usize| if k & bit == 0 { -1.0 } else { 1.0 };
+        length * sign(1) + width * sign(2) + height * sign(4)
+    })
 }
 
 /// Depth below which a projected corner is clamped (m), so a sigma point cannot put a
@@ -331,7 +343,7 @@ impl MeasurementContext {
     /// The three box rows `[u (px), v (px), area (px²) or sqrt(area) (px)]`.
     pub fn box_rows(&self, x: &StateVector) -> Vector3<f64> {
         let (x1, x2, x3) = (x[X1], x[X2], x[X3]);
-        match self.shape {
+        match &self.shape {
             ShapeGeometry::Flat { area_m2 } => {
                 let k = area_m2 * self.fx * self.fy;
                 let a = match self.area {
@@ -342,10 +354,10 @@ impl MeasurementContext {
                 };
                 Vector3::new(self.fx * x1 + self.cu, self.fy * x2 + self.cv, a)
             }
-            ShapeGeometry::Box { corners_e_m, R_ce } => {
+            ShapeGeometry::Box { corners_c_m, R_ce } => {
                 let x3g = self.guarded_x3(x3.abs());
                 let p = Vector3::new(x1, x2, 1.0) / x3g;
-                let [umin, umax, vmin, vmax] = self.clipped_to_image(real_camera_bounds(&p, &corners_e_m, &R_ce));
+                let [umin, umax, vmin, vmax] = self.clipped_to_image(real_camera_bounds(&(R_ce * p), corners_c_m));
                 // Mapped into `e` like a measured box: centre through the rotation, area by
                 // the homography's Jacobian 1/q3³ (geometry::rotate_feature).
                 let q = R_ce.transpose() * Vector3::new(0.5 * (umin + umax), 0.5 * (vmin + vmax), 1.0);
@@ -378,15 +390,19 @@ impl MeasurementContext {
         [b[0].max(u0).min(u1), b[1].min(u1).max(u0), b[2].max(v0).min(v1), b[3].min(v1).max(v0)]
     }
 
-    /// `ln(width/height)` of the box the real camera sees for the box model (`None` for
-    /// the flat model or a degenerate projection): what a detector's box's shape is
-    /// compared with to measure the heading.
-    pub fn box_aspect_ln(&self, x: &StateVector) -> Option<f64> {
-        let ShapeGeometry::Box { corners_e_m, R_ce } = self.shape else { return None };
-        let p = Vector3::new(x[X1], x[X2], 1.0) / self.guarded_x3(x[X3].abs());
-        let [umin, umax, vmin, vmax] = real_camera_bounds(&p, &corners_e_m, &R_ce);
-        let (w, h) = (self.fx * (umax - umin), self.fy * (vmax - vmin));
-        (w > 0.0 && h > 0.0).then(|| (w / h).ln())
+    /// `ln(width/height)` of the box the real camera sees for the box model `target` at `x`,
+    /// as a function of its heading (rad): what a detector's box's shape is compared with
+    /// to measure the heading. `None` for the flat model; the function's `None` for a
+    /// degenerate projection. What does not depend on the heading is computed once.
+    pub fn aspect_ln_by_heading<'a>(&'a self, target: &'a TargetConfig, x: &StateVector) -> Option<impl Fn(f64) -> Option<f64> + 'a> {
+        let ShapeGeometry::Box { R_ce, .. } = &self.shape else { return None };
+        let p_c_m = R_ce * (Vector3::new(x[X1], x[X2], 1.0) / self.guarded_x3(x[X3].abs()));
+        let R_cn = R_ce * self.R_ne.transpose();
+        Some(move |heading_rad: f64| {
+            let [umin, umax, vmin, vmax] = real_camera_bounds(&p_c_m, &box_corners_c_m(target, heading_rad, &R_cn));
+            let (w, h) = (self.fx * (umax - umin), self.fy * (vmax - vmin));
+            (w > 0.0 && h > 0.0).then(|| (w / h).ln())
+        })
     }
 
     /// Camera position `r_c = r_q − R_ne [x1, x2, 1] / x3` (NED, m).
@@ -397,11 +413,11 @@ impl MeasurementContext {
 }
 
 /// The bounding box `[u_min, u_max, v_min, v_max]` (real camera, normalised) of the box
-/// model's corners `corners_e_m` about the centre `p_e_m` (both `e` axes, m).
-fn real_camera_bounds(p_e_m: &Vector3<f64>, corners_e_m: &[Vector3<f64>; 8], R_ce: &Matrix3<f64>) -> [f64; 4] {
+/// model's corners `corners_c_m` about the centre `p_c_m` (both real-camera axes, m).
+fn real_camera_bounds(p_c_m: &Vector3<f64>, corners_c_m: &[Vector3<f64>; 8]) -> [f64; 4] {
     let (mut umin, mut umax, mut vmin, mut vmax) = (f64::MAX, f64::MIN, f64::MAX, f64::MIN);
-    for c in corners_e_m.iter() {
-        let q = R_ce * (p_e_m + c);
+    for c in corners_c_m.iter() {
+        let q = p_c_m + c;
         let z = q.z.max(MIN_CORNER_DEPTH_M);
         let (u, v) = (q.x / z, q.y / z);
         umin = umin.min(u);
@@ -447,16 +463,17 @@ impl GroundRow<'_> {
     /// The offset (e axes, m) of the box model's corner lowest in the real image from the
     /// centre at `p_e_m`; `None` for the flat model.
     pub fn lowest_corner(&self, p_e_m: &Vector3<f64>) -> Option<Vector3<f64>> {
-        let ShapeGeometry::Box { corners_e_m, R_ce } = &self.ctx.shape else { return None };
+        let ShapeGeometry::Box { corners_c_m, R_ce } = &self.ctx.shape else { return None };
+        let p_c_m = R_ce * p_e_m;
         let mut best = (f64::MIN, Vector3::zeros());
-        for c in corners_e_m.iter() {
-            let q = R_ce * (p_e_m + c);
+        for c in corners_c_m.iter() {
+            let q = p_c_m + c;
             let v = q.y / q.z.max(MIN_CORNER_DEPTH_M);
             if v > best.0 {
                 best = (v, *c);
             }
         }
-        Some(best.1)
+        Some(R_ce.transpose() * best.1)
     }
 
     pub fn centre(&self, x: &StateVector) -> Vector3<f64> {

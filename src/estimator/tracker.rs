@@ -222,6 +222,15 @@ struct Advance {
     ground_fused: bool,
 }
 
+/// The heading's part of one box's noise (`TargetEstimator::box_noise`): the measurement
+/// contexts at the heading ± `HEADING_DIFF_RAD`, clipped like the box, and the heading's σ
+/// (rad); `None` where the heading does not shape the box (the flat model, or a heading
+/// known exactly).
+struct HeadingSpread(Option<(MeasurementContext, MeasurementContext, f64)>);
+
+/// Step (rad) of the central differences in the heading.
+const HEADING_DIFF_RAD: f64 = 0.01;
+
 /// The ground row's measurement for one box (`TargetEstimator::ground_obs`).
 struct GroundObs {
     /// Forward distance (m) of the bottom edge's ground point from the camera.
@@ -250,7 +259,8 @@ impl BoxGate<'_> {
             return None;
         }
         let m = self.est.box_measurement(&self.pose, bbox)?;
-        let R_box = self.est.box_noise(&self.track, &self.pose, &self.x_pred, &m);
+        let spread = self.est.heading_spread(&self.track, &self.pose, &m);
+        let R_box = self.est.box_noise(&spread, &self.x_pred, &m);
         self.mp.nis(&m.z, &R_box).ok()
     }
 }
@@ -474,22 +484,26 @@ impl TargetEstimator {
 
     /// The box rows' noise: the detector's (`BoxMeasurement::r_diag`) plus, for the box model,
     /// what the heading's uncertainty does to the predicted box, `J_ψ J_ψᵀ σ_ψ²` (central
-    /// difference at the predicted mean; see `TargetConfig::heading_std_deg`).
-    fn box_noise(&self, track: &Track, pose: &Pose, x: &StateVector, m: &BoxMeasurement) -> Matrix3<f64> {
+    /// difference at `x`; see `TargetConfig::heading_std_deg`).
+    fn box_noise(&self, spread: &HeadingSpread, x: &StateVector, m: &BoxMeasurement) -> Matrix3<f64> {
         let mut R = Matrix3::from_diagonal(&m.r_diag);
-        if self.cfg.target.shape == Shape::Box {
-            let sigma = self.heading_std_rad(track);
-            if sigma > 0.0 {
-                const D: f64 = 0.01;
-                let hp = self.context(pose, track.heading_rad + D).clipped_like(m).box_rows(x);
-                let hm = self.context(pose, track.heading_rad - D).clipped_like(m).box_rows(x);
-                let J = (hp - hm) / (2.0 * D);
-                if J.iter().all(|v| v.is_finite()) {
-                    R += J * J.transpose() * (sigma * sigma);
-                }
+        if let Some((plus, minus, sigma)) = &spread.0 {
+            let J = (plus.box_rows(x) - minus.box_rows(x)) / (2.0 * HEADING_DIFF_RAD);
+            if J.iter().all(|v| v.is_finite()) {
+                R += J * J.transpose() * (sigma * sigma);
             }
         }
         R
+    }
+
+    /// The contexts `box_noise` differences for the box `m`, built once for every model of
+    /// a step.
+    fn heading_spread(&self, track: &Track, pose: &Pose, m: &BoxMeasurement) -> HeadingSpread {
+        let sigma = self.heading_std_rad(track);
+        HeadingSpread((self.cfg.target.shape == Shape::Box && sigma > 0.0).then(|| {
+            let at = |d: f64| self.context(pose, track.heading_rad + d).clipped_like(m);
+            (at(HEADING_DIFF_RAD), at(-HEADING_DIFF_RAD), sigma)
+        }))
     }
 
     /// After a fused box: the size estimate takes in where the filter's target stands
@@ -732,7 +746,7 @@ impl TargetEstimator {
         let mut var = obs.var + (offset * self.size.std_rel()).powi(2);
         let sigma_psi = self.heading_std_rad(track);
         if sigma_psi > 0.0 {
-            const D: f64 = 0.01;
+            const D: f64 = HEADING_DIFF_RAD;
             let at = |d: f64| {
                 let ctx_d = self.context(pose, track.heading_rad + d);
                 let r = GroundRow { ctx: &ctx_d, fwd_e: obs.fwd_e };
@@ -795,7 +809,7 @@ impl TargetEstimator {
     /// `q` (per reference step).
     fn predict(&self, belief: &Belief<N_X>, motion: &CameraMotion, dt: f64, q: &StateVector) -> Result<Prediction<N_X>, UkfError> {
         if !(dt > 0.0) {
-            return Ok(Prediction { belief: *belief, spread: belief.P, jittered: false });
+            return Ok(Prediction { belief: *belief, spread_diag: belief.P.diagonal(), jittered: false });
         }
         let f = TargetProcess::new(motion, dt);
         let Q = self.process_noise(&belief.x, motion.R_ne0.matrix(), q, dt);
@@ -816,6 +830,7 @@ impl TargetEstimator {
 
     /// Every model's prediction of the track to `pose` and its measurement, from the mixed
     /// beliefs (IMM step 1), and their mixture.
+    #[inline(always)]
     fn predict_bank(&self, track: &Track, pose: &Pose, q_ref: &StateVector, ctx: &MeasurementContext) -> Result<BankPrediction, UkfError> {
         let dt = pose.t_s - track.pose.t_s;
         let motion = self.motion(&track.pose, pose);
@@ -827,7 +842,7 @@ impl TargetEstimator {
                 (N_MODELS, c, mixed)
             }
         };
-        let mut preds = [Prediction { belief: track.belief, spread: track.belief.P, jittered: false }; N_MODELS];
+        let mut preds = [Prediction { belief: track.belief, spread_diag: track.belief.P.diagonal(), jittered: false }; N_MODELS];
         let mut mps = [MeasurementPrediction { z: SVector::zeros(), Pzz: SMatrix::zeros(), Pxz: SMatrix::zeros(), jittered: false }; N_MODELS];
         for j in 0..n {
             let q = if j == MANOEUVRE { self.manoeuvre_q(q_ref) } else { *q_ref };
@@ -896,9 +911,10 @@ impl TargetEstimator {
         let jitters = (0..n).map(|j| bank.preds[j].jittered as u64 + bank.mps[j].jittered as u64).sum::<u64>();
         let r_c = pose.kin.r_c_ned_m;
         let R_rc = self.r_rc();
-        let R_box_at = |x: &StateVector| match meas {
-            Some(m) => self.box_noise(track, pose, x, m),
-            None => Matrix3::from_diagonal(&Vector3::new(self.cfg.r_diag[0], self.cfg.r_diag[1], self.cfg.r_diag[2])),
+        let spread = meas.map(|m| self.heading_spread(track, pose, m));
+        let R_box_at = |x: &StateVector| match (meas, &spread) {
+            (Some(m), Some(spread)) => self.box_noise(spread, x, m),
+            _ => Matrix3::from_diagonal(&Vector3::new(self.cfg.r_diag[0], self.cfg.r_diag[1], self.cfg.r_diag[2])),
         };
         let R_full_with = |R_box: Matrix3<f64>| {
             let mut R = SMatrix::<f64, Z_ROWS, Z_ROWS>::zeros();
@@ -987,8 +1003,8 @@ impl TargetEstimator {
         let q_sample = match delta_x {
             Some(dx) if dt > 0.0 => {
                 let per_ref = self.cfg.q_reference_dt_s / dt;
-                let (P, spread) = (&box_P_cv, &bank.preds[CV].spread);
-                Some(StateVector::from_fn(|i, _| (P[(i, i)] + dx[i] * dx[i] - spread[(i, i)]) * per_ref))
+                let (P, spread) = (&box_P_cv, &bank.preds[CV].spread_diag);
+                Some(StateVector::from_fn(|i, _| (P[(i, i)] + dx[i] * dx[i] - spread[i]) * per_ref))
             }
             _ => None,
         };
@@ -1067,6 +1083,7 @@ impl TargetEstimator {
         out.is_finite().then_some(out)
     }
 
+    #[inline(always)]
     fn commit(&mut self, adv: Advance, dt_s: f64) -> StepReport {
         let c = &mut self.counters;
         c.cholesky_jitter += adv.jitters;
@@ -1268,10 +1285,13 @@ impl TargetEstimator {
             let half_width = ASPECT_WINDOW_SIGMAS * var.sqrt() / ASPECT_GRID_STEP_RAD + 2.0;
             let k_lo = (k_mean - half_width).floor().max(0.0) as usize;
             let k_hi = ((k_mean + half_width).ceil() as usize).min(ASPECT_GRID_N - 1);
-            for (k, total) in totals.iter_mut().enumerate().take(k_hi + 1).skip(k_lo) {
-                let psi = los_rad + sign * k as f64 * ASPECT_GRID_STEP_RAD;
-                if let Some(a) = self.context(&t.pose, psi).box_aspect_ln(x) {
-                    *total = (a_meas - a).powi(2) / a_var + wrap_half_turn(psi - mean).powi(2) / var;
+            let (ctx, target) = (self.context(&t.pose, mean), self.target_model());
+            if let Some(aspect_ln) = ctx.aspect_ln_by_heading(&target, x) {
+                for (k, total) in totals.iter_mut().enumerate().take(k_hi + 1).skip(k_lo) {
+                    let psi = los_rad + sign * k as f64 * ASPECT_GRID_STEP_RAD;
+                    if let Some(a) = aspect_ln(psi) {
+                        *total = (a_meas - a).powi(2) / a_var + wrap_half_turn(psi - mean).powi(2) / var;
+                    }
                 }
             }
             let k = (0..ASPECT_GRID_N).fold(0, |best, k| if totals[k] < totals[best] { k } else { best });

@@ -107,8 +107,9 @@ impl<const N: usize> Belief<N> {
 pub struct Prediction<const N: usize> {
     /// `x⁻` and `P⁻ = S_pred + Q`.
     pub belief: Belief<N>,
-    /// Spread of the propagated sigma points, before Q.
-    pub spread: SMatrix<f64, N, N>,
+    /// Diagonal of the propagated sigma points' spread, before Q (the adaptive Q's sample
+    /// needs no more, and a full matrix would be moved with every prediction).
+    pub spread_diag: SVector<f64, N>,
     /// Whether the prior's Cholesky needed jitter.
     pub jittered: bool,
 }
@@ -319,7 +320,7 @@ impl<const N: usize, const L: usize> Ukf<N, L> {
             return Err(UkfError::NonFinite);
         }
         let (x, spread) = self.moments(&pairs, N, nonlinear);
-        Ok(Prediction { belief: Belief { x, P: spread + Q }, spread, jittered: root.jittered })
+        Ok(Prediction { belief: Belief { x, P: spread + Q }, spread_diag: spread.diagonal(), jittered: root.jittered })
     }
 
     /// The measurement predicted from `predicted` (sigma points redrawn from it).
@@ -743,7 +744,7 @@ mod tests {
             let plain = u.predict(&b, &Curved::<false>, &Q).unwrap();
             let affine = u.predict(&b, &Curved::<true>, &Q).unwrap();
             for p in [plain, affine] {
-                assert!((p.belief.x - y).norm() < 1e-12 && (p.spread - spread).norm() < 1e-12, "{p:?}");
+                assert!((p.belief.x - y).norm() < 1e-12 && (p.spread_diag - spread.diagonal()).norm() < 1e-12, "{p:?}");
                 assert!((p.belief.P - (spread + Q)).norm() < 1e-12);
             }
         }
