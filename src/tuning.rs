@@ -63,6 +63,7 @@ pub const TUNING_KEYS: &[&str] = &[
     "estimator.target.heading_rate_std_dps",
     "estimator.target.heading_turn_radius_m",
     "estimator.target.heading_velocity_snr",
+    "estimator.target.heading_velocity_min_age_s",
     // The controller's gains and laws.
     "controller.gain_lambda_per_s",
     "controller.feed_forward",

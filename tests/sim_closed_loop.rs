@@ -230,3 +230,34 @@ fn a_braking_car_s_slow_velocity_does_not_turn_its_heading() {
     assert!(heading < 0.5 * heading_off, "{heading} against {heading_off}");
     assert!(vel < vel_off, "{vel} against {vel_off}");
 }
+
+/// The first 10 s of `paper` with a car 1.3 times the model's, on seeds 1 to 9, with the
+/// velocity's direction a heading measurement from `heading_velocity_min_age_s` of the track's
+/// age: the fewest of the seeds' in-view shares and their resets. A fresh track's velocity is
+/// made of its first boxes' range error while its σ_v already says it is known; measured
+/// with the age at 0, on seed 9 it dragged the heading 70° off in 0.1 s, the shape's window
+/// followed and the track was lost and restarted 6 times in the 10 s (over the whole run it
+/// never came back: 0 % of the frames fully in view).
+fn bigger_car_start(min_age_s: f64) -> (f64, u64) {
+    let mut worst = (f64::INFINITY, 0);
+    for seed in 1..=9 {
+        let mut s = scenario("paper", 10.0);
+        s.seed = seed;
+        s.target.length_m *= 1.3;
+        s.target.width_m *= 1.3;
+        s.target.height_m *= 1.3;
+        s.estimator.target.heading_velocity_min_age_s = min_age_s;
+        let m = sim(&s, Variant::default()).metrics;
+        worst = (worst.0.min(m.in_fov_pct), worst.1 + m.estimator_resets);
+    }
+    worst
+}
+
+#[test]
+fn a_fresh_track_s_velocity_does_not_turn_its_heading() {
+    let (in_view, resets) = bigger_car_start(boxtrack::estimator::EstimatorConfig::default().target.heading_velocity_min_age_s);
+    let (in_view_off, resets_off) = bigger_car_start(0.0);
+    eprintln!("default: {in_view:.1} % in view at worst, {resets} resets; at age 0: {in_view_off:.1} %, {resets_off}");
+    assert!(in_view >= 99.0 && resets == 0, "{in_view} % in view, {resets} resets");
+    assert!(resets_off > 0, "the test must see the failure it guards against: {resets_off} resets");
+}

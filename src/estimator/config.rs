@@ -192,6 +192,13 @@ pub struct TargetConfig {
     /// heading by many small steps — a braking car's range-rate noise turned into a heading
     /// 30° off, held while it stood (docs/estimator.md).
     pub heading_velocity_snr: f64,
+    /// The velocity's direction measures the heading only from this age of the track (s;
+    /// carried over a re-initialisation, which keeps the velocity). A fresh track's
+    /// velocity is made of its first boxes' range error while its σ_v already says it is
+    /// known: at the start of `paper` with a car 1.3 times the model's, seed 9, it dragged
+    /// the heading 70° off in 0.1 s, the shape's search window followed, and the track was
+    /// lost in every scenario (docs/estimator.md, "The heading of a fresh track").
+    pub heading_velocity_min_age_s: f64,
 }
 
 /// The length of the car whose yaw the heading's walk is configured for (m): the default
@@ -200,7 +207,7 @@ pub const REFERENCE_LENGTH_M: f64 = 4.6;
 
 impl Default for TargetConfig {
     fn default() -> Self {
-        Self { shape: Shape::Box, length_m: REFERENCE_LENGTH_M, width_m: 1.8, height_m: 1.5, heading_min_speed_mps: 0.5, heading_baseline_m: 1.5, heading_std_deg: 0.5, heading_velocity_std_deg: 3.0, heading_std_unknown_deg: 10.0, heading_from_aspect: true, heading_rate_std_dps: 20.0, heading_turn_radius_m: 5.0, heading_velocity_snr: 2.0 }
+        Self { shape: Shape::Box, length_m: REFERENCE_LENGTH_M, width_m: 1.8, height_m: 1.5, heading_min_speed_mps: 0.5, heading_baseline_m: 1.5, heading_std_deg: 0.5, heading_velocity_std_deg: 3.0, heading_std_unknown_deg: 10.0, heading_from_aspect: true, heading_rate_std_dps: 20.0, heading_turn_radius_m: 5.0, heading_velocity_snr: 2.0, heading_velocity_min_age_s: 1.0 }
     }
 }
 
@@ -238,6 +245,7 @@ impl Validate for TargetConfig {
         errors.check(ConfigError::in_range(key, "heading_rate_std_dps", self.heading_rate_std_dps, 0.0, 360.0));
         errors.check(ConfigError::in_range(key, "heading_turn_radius_m", self.heading_turn_radius_m, 0.0, 1e4));
         errors.check(ConfigError::in_range(key, "heading_velocity_snr", self.heading_velocity_snr, 0.0, 100.0));
+        errors.check(ConfigError::in_range(key, "heading_velocity_min_age_s", self.heading_velocity_min_age_s, 0.0, 60.0));
     }
 }
 

@@ -176,6 +176,8 @@ struct Track {
     q_diag: StateVector,
     /// Consecutive boxes outside the NIS gate.
     rejected_in_row: u32,
+    /// When the track started (s).
+    t_start_s: f64,
     /// The manoeuvre models' beliefs (`belief` is their mixture), with `[estimator.manoeuvre]`.
     models: Option<Models>,
 }
@@ -1017,6 +1019,7 @@ impl TargetEstimator {
         let models = track.models.map(|_| Models { beliefs, mu });
         let mut next = Track {
             rejected_in_row,
+            t_start_s: track.t_start_s,
             belief,
             pose: *pose,
             heading_rad: track.heading_rad,
@@ -1180,6 +1183,7 @@ impl TargetEstimator {
             t_last_box_s: pose.t_s,
             q_diag: self.adaptive.status().q_diag,
             rejected_in_row: 0,
+            t_start_s: pose.t_s,
             models: self.cfg.manoeuvre.enabled.then(|| Models::start(belief, imm::stationary(&self.cfg.manoeuvre.sojourn_s))),
         })
     }
@@ -1201,6 +1205,8 @@ impl TargetEstimator {
         let old = &adv.track.belief;
         track.belief.x.fixed_rows_mut::<3>(VEL).copy_from(&old.x.fixed_rows::<3>(VEL));
         track.belief.P.fixed_view_mut::<3, 3>(VEL, VEL).copy_from(&old.P.fixed_view::<3, 3>(VEL, VEL));
+        // The velocity kept is as old as the track it comes from.
+        track.t_start_s = adv.track.t_start_s;
         // The models restart from the new belief with what they knew of the motion.
         if let (Some(models), Some(old)) = (track.models.as_mut(), adv.track.models) {
             *models = Models::start(track.belief, old.mu);
@@ -1248,7 +1254,7 @@ impl TargetEstimator {
         let mut mean = t.heading_rad;
         let ray = Vector3::new(x[POS], x[POS + 1], x[POS + 2]) - t.pose.kin.r_c_ned_m;
         let los_rad = ray.y.atan2(ray.x);
-        let moving = speed >= tc.heading_min_speed_mps.max(tc.heading_velocity_snr * sigma_v);
+        let moving = speed >= tc.heading_min_speed_mps.max(tc.heading_velocity_snr * sigma_v) && t.pose.t_s - t.t_start_s >= tc.heading_velocity_min_age_s;
         if moving {
             // A box turned by δ either way from the line of sight has the same shape, so
             // the shape cannot tell the two apart, but the centre of its box can (the nearer
