@@ -425,7 +425,7 @@ impl TargetEstimator {
             let i = &self.intrinsics;
             self.noise.push(t_s, (m.z.x - i.cu) / i.fx, (m.z.y - i.cv) / i.fy, pose.kin.R_ne.matrix(), i.fx, i.fy);
         }
-        let Some(track) = self.track else {
+        let Some(track) = self.track.as_ref() else {
             return Ok(self.start(pose, meas.as_ref(), None));
         };
         let dt_s = t_s - track.pose.t_s;
@@ -438,7 +438,7 @@ impl TargetEstimator {
             self.counters.resets_coast += 1;
             return Ok(self.start(pose, None, Some(ResetReason::Coast { since_box_s })));
         }
-        match self.advance(&track, &pose, meas.as_ref()) {
+        match self.advance(track, &pose, meas.as_ref()) {
             Ok(adv) => {
                 let k = self.cfg.reinit_after_rejected;
                 match meas {
@@ -748,14 +748,13 @@ impl TargetEstimator {
         let mut var = obs.var + (offset * self.size.std_rel()).powi(2);
         let sigma_psi = self.heading_std_rad(track);
         if sigma_psi > 0.0 {
-            const D: f64 = HEADING_DIFF_RAD;
             let at = |d: f64| {
                 let ctx_d = self.context(pose, track.heading_rad + d);
                 let r = GroundRow { ctx: &ctx_d, fwd_e: obs.fwd_e };
                 r.lowest_corner(&p).map(|c| obs.fwd_e.dot(&c))
             };
-            if let (Some(a), Some(b)) = (at(D), at(-D)) {
-                let J = (a - b) / (2.0 * D);
+            if let (Some(a), Some(b)) = (at(HEADING_DIFF_RAD), at(-HEADING_DIFF_RAD)) {
+                let J = (a - b) / (2.0 * HEADING_DIFF_RAD);
                 var += (J * sigma_psi).powi(2).min((0.5 * offset).powi(2) + 1.0);
             }
         }
@@ -831,7 +830,8 @@ impl TargetEstimator {
     }
 
     /// Every model's prediction of the track to `pose` and its measurement, from the mixed
-    /// beliefs (IMM step 1), and their mixture.
+    /// beliefs (IMM step 1), and their mixture. Inlined: out of line, its ~3 KB result was
+    /// copied out of the `Result` on every step.
     #[inline(always)]
     fn predict_bank(&self, track: &Track, pose: &Pose, q_ref: &StateVector, ctx: &MeasurementContext) -> Result<BankPrediction, UkfError> {
         let dt = pose.t_s - track.pose.t_s;
@@ -1086,6 +1086,7 @@ impl TargetEstimator {
         out.is_finite().then_some(out)
     }
 
+    /// Inlined, so the `Advance` is not copied into its frame.
     #[inline(always)]
     fn commit(&mut self, adv: Advance, dt_s: f64) -> StepReport {
         let c = &mut self.counters;
